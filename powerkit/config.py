@@ -1,0 +1,114 @@
+"""Parameter models of the built-in components.
+
+Kept free of JAX imports: `powerkit validate` and `powerkit schema` import this module
+to check manifests without paying for (or needing) a JAX start-up.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Params(BaseModel):
+    """Base of every component's params: unknown keys are errors, not silent defaults."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --- env -------------------------------------------------------------------------------
+
+
+class GymnaxEnvParams(Params):
+    env_id: str = Field("CartPole-v1", description="gymnax environment id, e.g. CartPole-v1.")
+
+
+# --- agent (PPO is shared by curation and the POWER agent) --------------------------------
+
+
+class PPOParams(Params):
+    """PPO hyperparameters. Defaults follow the paper's Table 7 (CartPole column)."""
+
+    total_timesteps: int = Field(500_000, ge=1, description="Env steps over the whole run.")
+    num_envs: int = Field(32, ge=1, description="Parallel envs stepped in one scan step.")
+    num_steps: int = Field(128, ge=1, description="Rollout length per update.")
+    update_epochs: int = Field(4, ge=1)
+    num_minibatches: int = Field(4, ge=1, description="Minibatches per epoch (split over envs).")
+    lr: float = Field(2.5e-4, gt=0)
+    anneal_lr: bool = True
+    gamma: float = Field(0.99, gt=0, le=1)
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    clip_eps: float = Field(0.2, gt=0)
+    ent_coef: float = Field(0.01, ge=0)
+    vf_coef: float = Field(0.5, ge=0)
+    max_grad_norm: float = Field(0.5, gt=0)
+    activation: Literal["tanh", "relu"] = "tanh"
+    hidden_size: int = Field(128, ge=1, description="Width of the dense layers (and the GRU).")
+    log_chunks: int = Field(
+        20, ge=1, description="The jitted training program is run in this many chunks; "
+        "the host logs and shows progress between them."
+    )
+
+
+class RecurrentPPOParams(PPOParams):
+    """PPO with a GRU actor-critic; the hidden state is reset at episode starts."""
+
+
+class CurationPPOParams(PPOParams):
+    """The feed-forward PPO that produces behaviour checkpoints for curation."""
+
+    total_timesteps: int = 300_000
+    num_envs: int = 16
+    num_steps: int = 128
+    lr: float = 2.5e-3
+    hidden_size: int = 64
+    log_chunks: int = Field(10, ge=1, description="Checkpoints are taken at chunk boundaries.")
+
+
+# --- dataset ----------------------------------------------------------------------------
+
+
+class CuratedDatasetParams(Params):
+    """Paper §4.1: PPO in the real env, checkpoints from random to converged, episodes from each."""
+
+    transitions: int = Field(100_000, ge=100, description="Transitions to collect in total.")
+    checkpoints: int = Field(
+        10, ge=1, description="Behaviour policies: the random init plus checkpoints along training."
+    )
+    ppo: CurationPPOParams = CurationPPOParams()
+    save_to: str | None = Field(
+        None, description="Also write the dataset to this .npz path, for reuse with `dataset: file`."
+    )
+
+
+class FileDatasetParams(Params):
+    path: str = Field(..., description="A .npz written by powerkit (dataset: curated, save_to).")
+
+
+# --- world model ------------------------------------------------------------------------
+
+
+class MLPWorldModelParams(Params):
+    """An MLP that predicts Δobs and reward from (obs, action), trained with L2 loss."""
+
+    hidden_sizes: list[int] = Field([256, 256, 256], min_length=1)
+    activation: Literal["swish", "relu", "tanh"] = "swish"
+    lr: float = Field(1e-3, gt=0)
+    batch_size: int = Field(256, ge=1)
+    epochs: int = Field(8, ge=1)
+    val_fraction: float = Field(0.1, gt=0, lt=1, description="Held out for validation loss.")
+
+
+# --- sampler ----------------------------------------------------------------------------
+
+
+class DRParams(Params):
+    """Domain randomisation: a uniformly random member per episode. No parameters."""
+
+
+# --- evaluate ---------------------------------------------------------------------------
+
+
+class RealEnvEvalParams(Params):
+    episodes: int = Field(50, ge=1, description="Real-env episodes, vmapped.")
