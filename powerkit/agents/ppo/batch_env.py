@@ -1,0 +1,62 @@
+"""The batched-env protocol PPO trains against, and its real-env implementation.
+
+PPO never sees whether it steps a real gymnax env or the world-model ensemble: both are a
+``BatchEnv`` that auto-resets, reports each env's current *level* (the ensemble member; 0
+for a real env) and takes a look at every finished rollout (where a level sampler updates
+its scores).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+
+
+class RolloutSummary(NamedTuple):
+    """What a level sampler may score after a rollout; every array is ``[T, N]``."""
+
+    level: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    advantage: jax.Array
+
+
+class BatchEnv(Protocol):
+    num_envs: int
+    obs_dim: int
+    num_actions: int
+
+    def reset(self, key: jax.Array) -> tuple[jax.Array, Any]:
+        """Observations ``[N, obs_dim]`` and the batched state."""
+
+    def step(self, key: jax.Array, state: Any, action: jax.Array) -> tuple[jax.Array, Any, jax.Array, jax.Array, jax.Array]:
+        """``obs, state, reward, done, level`` with auto-reset; ``level`` is where each env stepped."""
+
+    def on_rollout(self, state: Any, rollout: RolloutSummary) -> tuple[Any, dict[str, jax.Array]]:
+        """Called once per rollout inside jit; returns the new state and metrics to log."""
+
+
+class GymnaxBatchEnv:
+    """``num_envs`` copies of a real gymnax env, vmapped."""
+
+    def __init__(self, real_env, num_envs: int):
+        self.real_env = real_env
+        self.num_envs = num_envs
+        self.obs_dim = real_env.obs_dim
+        self.num_actions = real_env.num_actions
+
+    def reset(self, key):
+        keys = jax.random.split(key, self.num_envs)
+        return jax.vmap(self.real_env.reset)(keys)
+
+    def step(self, key, state, action):
+        keys = jax.random.split(key, self.num_envs)
+        obs, state, reward, terminated, truncated, _ = jax.vmap(self.real_env.step)(keys, state, action)
+        done = terminated | truncated
+        return obs, state, reward, done, jnp.zeros(self.num_envs, jnp.int32)
+
+    def on_rollout(self, state, rollout):
+        return state, {}

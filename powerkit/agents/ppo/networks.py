@@ -1,0 +1,76 @@
+"""Actor-critic networks for PPO: a GRU one (the POWER agent) and a feed-forward one
+(curation policies). Both take ``(hidden, (obs, resets))`` over a time axis and return
+``(hidden, logits, value)``, so one PPO implementation drives either."""
+
+from __future__ import annotations
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax.linen.initializers import constant, orthogonal
+
+ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu}
+
+
+def _dense(features: int, scale: float = np.sqrt(2)) -> nn.Dense:
+    return nn.Dense(features, kernel_init=orthogonal(scale), bias_init=constant(0.0))
+
+
+class ScannedGRU(nn.Module):
+    """A GRU scanned over time whose carry is reset to zeros where ``resets`` is set."""
+
+    hidden_size: int
+
+    @functools.partial(
+        nn.scan, variable_broadcast="params", in_axes=0, out_axes=0, split_rngs={"params": False}
+    )
+    @nn.compact
+    def __call__(self, carry, inputs):
+        x, resets = inputs
+        carry = jnp.where(resets[:, None], jnp.zeros_like(carry), carry)
+        carry, y = nn.GRUCell(features=self.hidden_size)(carry, x)
+        return carry, y
+
+
+class RecurrentActorCritic(nn.Module):
+    num_actions: int
+    hidden_size: int = 128
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, hidden, inputs):
+        obs, resets = inputs  # [T, B, D], [T, B]
+        act = ACTIVATIONS[self.activation]
+        x = act(_dense(self.hidden_size)(obs))
+        hidden, x = ScannedGRU(self.hidden_size)(hidden, (x, resets))
+        logits = _dense(self.num_actions, 0.01)(act(_dense(self.hidden_size)(x)))
+        value = _dense(1, 1.0)(act(_dense(self.hidden_size)(x)))
+        return hidden, logits, jnp.squeeze(value, -1)
+
+    def initial_hidden(self, batch: int) -> jax.Array:
+        return jnp.zeros((batch, self.hidden_size))
+
+
+class FeedForwardActorCritic(nn.Module):
+    num_actions: int
+    hidden_size: int = 64
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, hidden, inputs):
+        obs, _ = inputs
+        act = ACTIVATIONS[self.activation]
+        pi = act(_dense(self.hidden_size)(obs))
+        pi = act(_dense(self.hidden_size)(pi))
+        logits = _dense(self.num_actions, 0.01)(pi)
+        v = act(_dense(self.hidden_size)(obs))
+        v = act(_dense(self.hidden_size)(v))
+        value = _dense(1, 1.0)(v)
+        return hidden, logits, jnp.squeeze(value, -1)
+
+    def initial_hidden(self, batch: int) -> jax.Array:
+        # A zero-width carry keeps one code path for both networks.
+        return jnp.zeros((batch, 0))

@@ -1,0 +1,264 @@
+"""PPO: one implementation for curation (real env, feed-forward), the online baseline and
+the POWER agent (world models, GRU).
+
+The whole update — rollout, GAE, epochs of minibatch updates, the level sampler's update —
+is one pure function; ``train_ppo`` jits ``n`` of them scanned together and runs that
+program in chunks so the host can log and show progress in between.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import distrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from powerkit.agents.ppo.batch_env import BatchEnv, RolloutSummary
+from powerkit.agents.ppo.networks import FeedForwardActorCritic, RecurrentActorCritic
+from powerkit.config import PPOParams
+from powerkit.errors import PowerkitError
+
+
+class Transition(NamedTuple):
+    reset: jax.Array  # the network's reset flag for this step's input (previous step's done)
+    done: jax.Array  # the episode ended with this step
+    action: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    log_prob: jax.Array
+    obs: jax.Array
+    level: jax.Array
+
+
+class PPOState(NamedTuple):
+    params: Any
+    opt_state: Any
+    env_state: Any
+    obs: jax.Array
+    done: jax.Array
+    hidden: jax.Array
+    episode_return: jax.Array
+    key: jax.Array
+    updates_done: jax.Array
+
+
+@dataclass(frozen=True)
+class PPOPlan:
+    """How the requested timesteps turn into updates and chunks."""
+
+    steps_per_update: int
+    updates_per_chunk: int
+    num_chunks: int
+
+    @property
+    def num_updates(self) -> int:
+        return self.updates_per_chunk * self.num_chunks
+
+    @property
+    def env_steps(self) -> int:
+        return self.num_updates * self.steps_per_update
+
+
+def plan_ppo(cfg: PPOParams) -> PPOPlan:
+    if cfg.num_envs % cfg.num_minibatches:
+        raise PowerkitError(
+            f"agent.params: num_envs ({cfg.num_envs}) must be a multiple of num_minibatches "
+            f"({cfg.num_minibatches}); minibatches split the envs so each keeps whole sequences"
+        )
+    steps_per_update = cfg.num_envs * cfg.num_steps
+    num_updates = max(1, cfg.total_timesteps // steps_per_update)
+    # Equal chunks keep one compiled program; the total is rounded up to a whole chunk.
+    num_chunks = min(cfg.log_chunks, num_updates)
+    updates_per_chunk = math.ceil(num_updates / num_chunks)
+    num_chunks = math.ceil(num_updates / updates_per_chunk)
+    return PPOPlan(steps_per_update, updates_per_chunk, num_chunks)
+
+
+def make_network(cfg: PPOParams, num_actions: int, recurrent: bool):
+    cls = RecurrentActorCritic if recurrent else FeedForwardActorCritic
+    return cls(num_actions=num_actions, hidden_size=cfg.hidden_size, activation=cfg.activation)
+
+
+def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable]:
+    """Returns pure ``init(key) -> PPOState`` and ``update(state) -> (state, metrics)``."""
+    plan = plan_ppo(cfg)
+    n_envs, n_mb = cfg.num_envs, cfg.num_minibatches
+    total_opt_steps = plan.num_updates * cfg.update_epochs * n_mb
+
+    def lr_schedule(count):
+        frac = 1.0 - count / total_opt_steps
+        return cfg.lr * frac if cfg.anneal_lr else cfg.lr
+
+    tx = optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm),
+        optax.adam(learning_rate=lr_schedule if cfg.anneal_lr else cfg.lr, eps=1e-5),
+    )
+
+    def init(key):
+        k_net, k_env, k_run = jax.random.split(key, 3)
+        hidden = network.initial_hidden(n_envs)
+        dummy = (jnp.zeros((1, n_envs, env.obs_dim)), jnp.zeros((1, n_envs), bool))
+        params = network.init(k_net, hidden, dummy)
+        obs, env_state = env.reset(k_env)
+        return PPOState(
+            params=params, opt_state=tx.init(params), env_state=env_state, obs=obs,
+            done=jnp.zeros(n_envs, bool), hidden=hidden,
+            episode_return=jnp.zeros(n_envs), key=k_run, updates_done=jnp.zeros((), jnp.int32),
+        )
+
+    def rollout_step(carry, _):
+        params, env_state, obs, done, hidden, ep_ret, key = carry
+        key, k_act, k_env = jax.random.split(key, 3)
+        hidden, logits, value = network.apply(params, hidden, (obs[None], done[None]))
+        pi = distrax.Categorical(logits=logits[0])
+        action = pi.sample(seed=k_act)
+        log_prob = pi.log_prob(action)
+        next_obs, env_state, reward, next_done, level = env.step(k_env, env_state, action)
+        ep_ret = ep_ret + reward
+        finished = jnp.where(next_done, ep_ret, 0.0)
+        ep_ret = jnp.where(next_done, 0.0, ep_ret)
+        tr = Transition(done, next_done, action, value[0], reward, log_prob, obs, level)
+        return (params, env_state, next_obs, next_done, hidden, ep_ret, key), (tr, finished)
+
+    def gae(traj: Transition, last_value):
+        def step(carry, t):
+            adv, next_value = carry
+            not_done = 1.0 - t.done
+            delta = t.reward + cfg.gamma * next_value * not_done - t.value
+            adv = delta + cfg.gamma * cfg.gae_lambda * not_done * adv
+            return (adv, t.value), adv
+
+        _, advantages = jax.lax.scan(step, (jnp.zeros_like(last_value), last_value), traj, reverse=True)
+        return advantages, advantages + traj.value
+
+    def loss_fn(params, init_hidden, traj: Transition, advantages, targets):
+        _, logits, value = network.apply(params, init_hidden, (traj.obs, traj.reset))
+        pi = distrax.Categorical(logits=logits)
+        log_prob = pi.log_prob(traj.action)
+        value_clipped = traj.value + (value - traj.value).clip(-cfg.clip_eps, cfg.clip_eps)
+        value_loss = 0.5 * jnp.maximum((value - targets) ** 2, (value_clipped - targets) ** 2).mean()
+        ratio = jnp.exp(log_prob - traj.log_prob)
+        adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        actor_loss = -jnp.minimum(ratio * adv, ratio.clip(1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
+        entropy = pi.entropy().mean()
+        total = actor_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+        approx_kl = ((ratio - 1) - jnp.log(ratio)).mean()
+        return total, (value_loss, actor_loss, entropy, approx_kl)
+
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def update(state: PPOState):
+        init_hidden = state.hidden
+        carry = (state.params, state.env_state, state.obs, state.done, state.hidden, state.episode_return, state.key)
+        carry, (traj, finished) = jax.lax.scan(rollout_step, carry, None, cfg.num_steps)
+        params, env_state, obs, done, hidden, ep_ret, key = carry
+        _, _, last_value = network.apply(params, hidden, (obs[None], done[None]))
+        advantages, targets = gae(traj, last_value[0])
+
+        def epoch(carry, _):
+            params, opt_state, key = carry
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, n_envs)
+
+            def split(x):  # [T, N, ...] -> [n_mb, T, N/n_mb, ...] along the env axis
+                x = jnp.take(x, perm, axis=1)
+                x = x.reshape(x.shape[0], n_mb, n_envs // n_mb, *x.shape[2:])
+                return jnp.swapaxes(x, 0, 1)
+
+            mbs = (
+                jnp.take(init_hidden, perm, axis=0).reshape(n_mb, n_envs // n_mb, init_hidden.shape[-1]),
+                jax.tree.map(split, traj), split(advantages), split(targets),
+            )
+
+            def minibatch(carry, mb):
+                params, opt_state = carry
+                (loss, aux), grads = grad_fn(params, *mb)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), (loss, *aux)
+
+            (params, opt_state), losses = jax.lax.scan(minibatch, (params, opt_state), mbs)
+            return (params, opt_state, key), losses
+
+        (params, opt_state, key), losses = jax.lax.scan(
+            epoch, (params, state.opt_state, key), None, cfg.update_epochs
+        )
+        env_state, level_metrics = env.on_rollout(
+            env_state, RolloutSummary(traj.level, traj.value, traj.reward, traj.done, advantages)
+        )
+        n_finished = traj.done.sum()
+        metrics = {
+            "loss/total": losses[0].mean(), "loss/value": losses[1].mean(),
+            "loss/actor": losses[2].mean(), "loss/entropy": losses[3].mean(),
+            "loss/approx_kl": losses[4].mean(),
+            "episode_return_sum": finished.sum(), "episodes": n_finished,
+            **level_metrics,
+        }
+        new_state = PPOState(params, opt_state, env_state, obs, done, hidden, ep_ret, key, state.updates_done + 1)
+        return new_state, metrics
+
+    return init, update
+
+
+def make_chunk(update: Callable, updates_per_chunk: int) -> Callable:
+    """``updates_per_chunk`` updates scanned into one pure function (jit or vmap it)."""
+
+    def chunk(state):
+        return jax.lax.scan(lambda s, _: update(s), state, None, updates_per_chunk)
+
+    return chunk
+
+
+@dataclass
+class PPOResult:
+    params: Any
+    network: Any
+    plan: PPOPlan
+    history: list[dict[str, float]]
+    final_state: PPOState
+
+
+def summarise_chunk(metrics: dict[str, np.ndarray]) -> dict[str, float]:
+    """Host-side reduction of one chunk's per-update metrics."""
+    m = {k: np.asarray(v) for k, v in metrics.items()}
+    episodes = float(m.pop("episodes").sum())
+    return_sum = float(m.pop("episode_return_sum").sum())
+    out = {k: float(v.mean()) for k, v in m.items() if v.ndim <= 1}
+    out.update({k: v.mean(0).tolist() for k, v in m.items() if v.ndim > 1})
+    out["episodes"] = episodes
+    out["episode_return_mean"] = return_sum / episodes if episodes else float("nan")
+    return out
+
+
+def train_ppo(
+    cfg: PPOParams,
+    env: BatchEnv,
+    key: jax.Array,
+    *,
+    recurrent: bool,
+    on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], None] | None = None,
+) -> PPOResult:
+    """Train PPO on ``env``; ``on_chunk(i, plan, summary, state)`` runs on the host between chunks."""
+    plan = plan_ppo(cfg)
+    network = make_network(cfg, env.num_actions, recurrent)
+    init, update = make_ppo(cfg, env, network)
+    chunk = jax.jit(make_chunk(update, plan.updates_per_chunk))
+    state = jax.jit(init)(key)
+    history = []
+    for i in range(plan.num_chunks):
+        state, metrics = chunk(state)
+        summary = summarise_chunk(jax.device_get(metrics))
+        summary["env_steps"] = (i + 1) * plan.updates_per_chunk * plan.steps_per_update
+        if not np.isfinite(summary["loss/total"]):
+            raise PowerkitError(
+                f"agent: PPO loss became {summary['loss/total']} after {summary['env_steps']} env steps; "
+                "try a lower agent.params.lr or max_grad_norm"
+            )
+        history.append(summary)
+        if on_chunk is not None:
+            on_chunk(i, plan, summary, state)
+    return PPOResult(state.params, network, plan, history, state)

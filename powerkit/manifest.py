@@ -1,0 +1,473 @@
+"""Manifests: one YAML file per experiment, validated against the registered plugins.
+
+Loading goes YAML → OmegaConf (dotlist overrides merged, ``${...}`` interpolations
+resolved) → a plain container → pydantic: first the framework's :class:`Manifest` model,
+then each stage's ``params`` against the params model of the plugin that stage names.
+Every problem found is reported at once, each as ``dotted.yaml.path: message``.
+
+Nothing here imports JAX, so ``powerkit validate`` stays fast and works without it.
+"""
+
+from __future__ import annotations
+
+import difflib
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Union, get_args, get_origin
+
+import yaml
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic.json_schema import models_json_schema
+
+from powerkit.errors import PowerkitError
+from powerkit.registry import Component, Registry, UnknownComponentError, get_registry
+
+Loc = tuple[str | int, ...]
+
+
+# --- the framework's own models --------------------------------------------------------
+
+
+class StageSpec(BaseModel):
+    """One stage of the pipeline: which plugin runs it, and that plugin's params."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    plugin: str = Field(..., description="Name of a registered component of this stage's kind.")
+    params: dict[str, Any] = Field(
+        default_factory=dict, description="Validated by the plugin's own params model."
+    )
+
+    @field_validator("params", mode="before")
+    @classmethod
+    def _empty_params(cls, value: Any) -> Any:
+        # `params:` with every line commented out is YAML null; it means "all defaults".
+        return {} if value is None else value
+
+
+class EnsembleSpec(BaseModel):
+    """How many world-model members to train, and how many to hold out of agent training."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    members: int = Field(10, ge=1, description="Ensemble size M, trained in one vmapped program.")
+    holdout: int = Field(
+        0, ge=0, description="Members kept out of agent training (early-stopping signal)."
+    )
+
+    @model_validator(mode="after")
+    def _some_members_train(self) -> EnsembleSpec:
+        if self.holdout >= self.members:
+            raise ValueError(
+                f"holdout ({self.holdout}) must be less than members ({self.members})"
+            )
+        return self
+
+
+class WorldModelStage(StageSpec):
+    """The world-model stage also sets the ensemble, which the framework (not the plugin) owns."""
+
+    ensemble: EnsembleSpec = Field(default_factory=EnsembleSpec)
+
+
+class Manifest(BaseModel):
+    """A whole experiment: a name, a seed, and one spec per stage."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(
+        ..., pattern=r"^[A-Za-z0-9_.-]+$", description="Run directory name: runs/<name>/<run id>/."
+    )
+    seed: int = Field(0, description="Root PRNG seed of the run.")
+    env: StageSpec
+    dataset: StageSpec
+    world_model: WorldModelStage
+    sampler: StageSpec
+    agent: StageSpec
+    evaluate: StageSpec
+
+
+# Manifest stage -> registry kind. The same today; kept apart so a stage can be renamed.
+STAGE_KINDS: dict[str, str] = {
+    "env": "env",
+    "dataset": "dataset",
+    "world_model": "world_model",
+    "sampler": "sampler",
+    "agent": "agent",
+    "evaluate": "evaluate",
+}
+
+
+class ManifestError(PowerkitError):
+    """A manifest that cannot be loaded or does not validate; ``problems`` lists every issue."""
+
+    def __init__(self, problems: Sequence[str] | str):
+        self.problems: list[str] = [problems] if isinstance(problems, str) else list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+@dataclass(frozen=True)
+class ResolvedManifest:
+    """A validated manifest: overrides and interpolations applied, params validated."""
+
+    manifest: Manifest
+    params: dict[str, BaseModel]
+    components: dict[str, Component]
+    data: dict[str, Any]
+    source: Path | None = None
+
+    def params_of(self, stage: str) -> BaseModel:
+        """The validated params instance of ``stage`` (e.g. ``"agent"``)."""
+        try:
+            return self.params[stage]
+        except KeyError:
+            raise KeyError(f"no stage {stage!r} (stages: {', '.join(self.params)})") from None
+
+    def to_yaml(self) -> str:
+        """The resolved manifest as YAML: what a run directory stores as ``manifest.yaml``."""
+        return OmegaConf.to_yaml(OmegaConf.create(self.data))
+
+
+# --- loading ---------------------------------------------------------------------------
+
+
+def load_manifest(
+    path: str | Path, overrides: Sequence[str] = (), registry: Registry | None = None
+) -> ResolvedManifest:
+    """Load, override, resolve and validate a manifest file; :class:`ManifestError` if not valid.
+
+    ``overrides`` are OmegaConf dotlist entries such as ``agent.params.lr=1e-3``.
+    """
+    path = Path(path)
+    cfg = _read_yaml(path)
+    cfg = _apply_overrides(cfg, overrides)
+    data = _resolve(cfg)
+    return validate_manifest(data, registry=registry, source=path)
+
+
+def validate_manifest(
+    data: Mapping[str, Any], registry: Registry | None = None, source: Path | None = None
+) -> ResolvedManifest:
+    """Validate an already-resolved manifest container (see :func:`load_manifest`)."""
+    registry = get_registry() if registry is None else registry
+    if not isinstance(data, Mapping):
+        raise ManifestError(f"a manifest must be a mapping, got {type(data).__name__}")
+    problems: list[tuple[Loc, str]] = []
+    manifest: Manifest | None = None
+    try:
+        manifest = Manifest.model_validate(data)
+    except ValidationError as e:
+        problems += _pydantic_problems(e, (), Manifest)
+
+    params: dict[str, BaseModel] = {}
+    components: dict[str, Component] = {}
+    # Plugin checks run even when the framework-level model failed elsewhere, so a user
+    # sees every problem in one pass; a stage whose shape is wrong was reported above.
+    for stage, kind in STAGE_KINDS.items():
+        spec = data.get(stage)
+        if not isinstance(spec, Mapping) or not isinstance(spec.get("plugin"), str):
+            continue
+        try:
+            component = registry.get(kind, spec["plugin"])
+        except UnknownComponentError as e:
+            problems.append(((stage, "plugin"), str(e)))
+            continue
+        components[stage] = component
+        raw = spec.get("params")
+        raw = {} if raw is None else raw
+        if not isinstance(raw, Mapping):
+            continue
+        try:
+            params[stage] = component.params.model_validate(raw)
+        except ValidationError as e:
+            problems += _pydantic_problems(e, (stage, "params"), component.params)
+
+    if problems or manifest is None:
+        raise ManifestError(_sorted_problems(problems))
+    return ResolvedManifest(
+        manifest=manifest, params=params, components=components,
+        data=_plain(data), source=source,
+    )
+
+
+def _read_yaml(path: Path) -> DictConfig:
+    if not path.is_file():
+        raise ManifestError(f"{path}: no such manifest file")
+    try:
+        # OmegaConf.load, not yaml.safe_load: it reads `1e-3` as a float and rejects
+        # duplicate keys, the same YAML dialect as the dotlist overrides.
+        cfg = OmegaConf.load(path)
+    except yaml.YAMLError as e:
+        raise ManifestError(_yaml_problem(path, e)) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ManifestError(f"{path}: cannot read: {e}") from None
+    except OmegaConfBaseException as e:
+        raise ManifestError(f"{path}: {_first_line(e)}") from None
+    if not isinstance(cfg, DictConfig):
+        raise ManifestError(
+            f"{path}: a manifest must be a mapping of keys to values, got a list"
+        )
+    return cfg
+
+
+def _yaml_problem(path: Path, e: yaml.YAMLError) -> str:
+    mark = getattr(e, "problem_mark", None)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    problem = getattr(e, "problem", None) or str(e)
+    context = getattr(e, "context", None)
+    context_mark = getattr(e, "context_mark", None)
+    if context and context_mark is not None:
+        problem += f" ({context} at line {context_mark.line + 1})"
+    elif context:
+        problem += f" ({context})"
+    return f"{path}: {where}YAML syntax error: {problem}"
+
+
+def _apply_overrides(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
+    problems = []
+    for override in overrides:
+        key, sep, _ = override.partition("=")
+        if not sep or not key.strip():
+            problems.append(f"override '{override}': expected KEY=VALUE, e.g. agent.params.lr=1e-3")
+            continue
+        try:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override]))
+        except yaml.YAMLError as e:
+            problems.append(f"override '{override}': cannot parse the value: {_yaml_text(e)}")
+        except (OmegaConfBaseException, TypeError, ValueError) as e:
+            problems.append(f"override '{override}': {_first_line(e)}")
+    if problems:
+        raise ManifestError(problems)
+    assert isinstance(cfg, DictConfig)
+    return cfg
+
+
+def _resolve(cfg: DictConfig) -> dict[str, Any]:
+    problems: list[str] = []
+    _check_interpolations(cfg, OmegaConf.to_container(cfg, resolve=False), (), problems)
+    if problems:
+        raise ManifestError(problems)
+    try:
+        data = OmegaConf.to_container(cfg, resolve=True)
+    except OmegaConfBaseException as e:  # pragma: no cover - the walk above finds these first
+        raise ManifestError(f"{getattr(e, 'full_key', '') or '<manifest>'}: {_first_line(e)}")
+    assert isinstance(data, dict)
+    return data
+
+
+def _check_interpolations(node: Any, raw: Any, loc: Loc, problems: list[str]) -> None:
+    """Resolve every leaf one by one, so each broken ``${...}`` is reported with its path."""
+    items = raw.items() if isinstance(raw, dict) else enumerate(raw)
+    for key, raw_value in items:
+        here = loc + (key,)
+        try:
+            value = node[key]
+        except MissingMandatoryValue:
+            problems.append(f"{_path(here)}: missing value (???)")
+            continue
+        except OmegaConfBaseException as e:
+            problems.append(
+                f"{_path(here)}: cannot resolve interpolation {raw_value}: {_first_line(e)}"
+            )
+            continue
+        if isinstance(raw_value, (dict, list)) and isinstance(value, (DictConfig, ListConfig)):
+            _check_interpolations(value, raw_value, here, problems)
+
+
+# --- pydantic errors → YAML paths ------------------------------------------------------
+
+
+def _pydantic_problems(
+    error: ValidationError, prefix: Loc, model: type[BaseModel]
+) -> list[tuple[Loc, str]]:
+    out = []
+    for e in error.errors(include_url=False):
+        loc = tuple(e["loc"])
+        kind = e["type"]
+        if kind == "missing":
+            message = "field required"
+        elif kind == "extra_forbidden":
+            message = "unknown field"
+            close = difflib.get_close_matches(str(loc[-1]), _field_names(model, loc[:-1]), n=1)
+            if close:
+                message += f" (did you mean '{close[0]}'?)"
+        elif kind in ("model_type", "dict_type") and len(loc) == 1 and loc[0] in STAGE_KINDS:
+            message = (
+                "expected a mapping like {plugin: NAME, params: {...}} "
+                f"(got {_short_repr(e.get('input'))})"
+            )
+        else:
+            message = e["msg"]
+            # Our own validators raise ValueError; pydantic's prefix adds nothing for a user.
+            message = message.removeprefix("Value error, ")
+            if kind not in ("value_error", "assertion_error") and "input" in e:
+                message += f" (got {_short_repr(e['input'])})"
+        out.append((prefix + loc, message))
+    return out
+
+
+def _short_repr(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _field_names(model: type[BaseModel], loc: Loc) -> list[str]:
+    """Field names (and aliases) of the model found at ``loc`` inside ``model``, for hints."""
+    candidates: list[Any] = [model]
+    for part in loc:
+        nxt: list[Any] = []
+        for tp in _flatten(candidates):
+            if _is_model(tp):
+                if isinstance(part, str) and part in tp.model_fields:
+                    nxt.append(tp.model_fields[part].annotation)
+                elif part == tp.__name__:  # pydantic tags union members with the class name
+                    nxt.append(tp)
+                continue
+            origin, args = get_origin(tp), get_args(tp)
+            if isinstance(part, int) and origin in (list, tuple, set, frozenset, Sequence) and args:
+                nxt.append(args[0])
+            elif origin in (dict, Mapping) and len(args) == 2:
+                nxt.append(args[1])
+        candidates = nxt
+    names: list[str] = []
+    for tp in _flatten(candidates):
+        if _is_model(tp):
+            for name, field in tp.model_fields.items():
+                names.append(name)
+                if field.alias and field.alias != name:
+                    names.append(field.alias)
+    return names
+
+
+def _flatten(types_: list[Any]) -> list[Any]:
+    out = []
+    for tp in types_:
+        origin = get_origin(tp)
+        if origin in (Union, types.UnionType):
+            out += _flatten(list(get_args(tp)))
+        elif origin is typing.Annotated:
+            out += _flatten([get_args(tp)[0]])
+        else:
+            out.append(tp)
+    return out
+
+
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+_TOP_ORDER = list(Manifest.model_fields)
+
+
+def _sorted_problems(problems: list[tuple[Loc, str]]) -> list[str]:
+    # Grouped in the order a manifest is written (name, seed, env, ... evaluate), so the
+    # problems of one stage sit together even though they come from two validation passes.
+    def key(item: tuple[Loc, str]) -> int:
+        top = item[0][0] if item[0] else ""
+        return _TOP_ORDER.index(top) if top in _TOP_ORDER else len(_TOP_ORDER)
+
+    return [f"{_path(loc) or '<manifest>'}: {msg}" for loc, msg in sorted(problems, key=key)]
+
+
+def _path(loc: Loc) -> str:
+    """``("a", "b", 0, "c")`` → ``"a.b[0].c"``, the key syntax OmegaConf overrides accept."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def _first_line(e: BaseException) -> str:
+    # OmegaConf appends "full_key: ... object_type=..." lines; the path is given separately.
+    return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+
+
+def _yaml_text(e: yaml.YAMLError) -> str:
+    return getattr(e, "problem", None) or _first_line(e)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+# --- JSON Schema for editors ----------------------------------------------------------
+
+
+def manifest_json_schema(registry: Registry | None = None) -> dict[str, Any]:
+    """A JSON Schema (2020-12) of manifests, with each stage's params checked per plugin."""
+    registry = get_registry() if registry is None else registry
+    param_models: list[type[BaseModel]] = []
+    for kind in STAGE_KINDS.values():
+        for component in registry.components(kind):
+            if component.params not in param_models:
+                param_models.append(component.params)
+    # One call for every model, so their $defs share one namespace (pydantic renames
+    # clashing class names) and every "#/$defs/..." ref resolves from the document root.
+    ours = [Manifest, StageSpec, WorldModelStage, EnsembleSpec]
+    models = ours + [m for m in param_models if m not in ours]
+    keys, top = models_json_schema(
+        [(m, "validation") for m in models], ref_template="#/$defs/{model}"
+    )
+    defs: dict[str, Any] = top.get("$defs", {})
+    ref_name = {m: keys[(m, "validation")]["$ref"].rsplit("/", 1)[-1] for m in models}
+    root = defs.pop(ref_name[Manifest])
+
+    for stage, kind in STAGE_KINDS.items():
+        components = registry.components(kind)
+        base = StageSpec if stage != "world_model" else WorldModelStage
+        properties: dict[str, Any] = {
+            "plugin": {
+                "type": "string",
+                "description": f"A registered {kind} component.",
+                **({"enum": [c.name for c in components]} if components else {}),
+            },
+            "params": {"type": "object", "default": {}, "description": "The plugin's params."},
+        }
+        if base is WorldModelStage:
+            properties["ensemble"] = {"$ref": f"#/$defs/{ref_name[EnsembleSpec]}"}
+        branches = []
+        for c in components:
+            params_ref = {"$ref": f"#/$defs/{ref_name[c.params]}"}
+            then: dict[str, Any] = {"properties": {"params": params_ref}}
+            if defs.get(ref_name[c.params], {}).get("required"):
+                then["required"] = ["params"]
+            branches.append(
+                {"if": {"properties": {"plugin": {"const": c.name}}, "required": ["plugin"]},
+                 "then": then}
+            )
+        stage_schema: dict[str, Any] = {
+            "type": "object",
+            "title": base.__name__,
+            "description": f"The {stage} stage.",
+            "properties": properties,
+            "required": ["plugin"],
+            "additionalProperties": False,
+        }
+        if branches:
+            stage_schema["allOf"] = branches
+        root["properties"][stage] = stage_schema
+
+    # The generic stage models are now inlined per stage; drop their unused defs.
+    for model in (StageSpec, WorldModelStage):
+        if model not in param_models:
+            defs.pop(ref_name[model], None)
+    schema = {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        **root,
+        "title": "powerkit manifest",
+        "$defs": defs,
+    }
+    return schema
+

@@ -1,0 +1,299 @@
+"""Manifest loading: overrides, interpolation, and problems reported at their YAML path."""
+
+from __future__ import annotations
+
+import pytest
+from omegaconf import OmegaConf
+
+from powerkit.config import CurationPPOParams, RecurrentPPOParams
+from powerkit.manifest import (
+    STAGE_KINDS,
+    Manifest,
+    ManifestError,
+    ResolvedManifest,
+    load_manifest,
+    manifest_json_schema,
+)
+from powerkit.registry import load_registry
+
+VALID = """\
+name: tiny-cartpole
+seed: 3
+env:
+  plugin: gymnax
+  params: {env_id: CartPole-v1}
+dataset:
+  plugin: curated
+  params: {transitions: 2000, checkpoints: 4}
+world_model:
+  plugin: mlp
+  params: {epochs: 1}
+  ensemble: {members: 3}
+sampler:
+  plugin: dr
+agent:
+  plugin: ppo_rnn
+  params: {total_timesteps: 1000}
+evaluate:
+  plugin: real_env
+  params: {episodes: 5}
+"""
+
+
+@pytest.fixture(scope="module")
+def registry():
+    return load_registry()
+
+
+@pytest.fixture
+def write(tmp_path):
+    """Write a manifest, optionally replacing one line of VALID, and return its path."""
+
+    def _write(text: str = VALID, name: str = "m.yaml", **replace: str):
+        for old, new in replace.items():
+            assert old in text
+            text = text.replace(old, new)
+        path = tmp_path / name
+        path.write_text(text)
+        return path
+
+    return _write
+
+
+def problems_of(path, registry, overrides=()):
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, overrides, registry=registry)
+    return err.value.problems
+
+
+def r(old: str, new: str) -> dict[str, str]:
+    return {old: new}
+
+
+def test_valid_manifest_loads_with_typed_params(write, registry):
+    resolved = load_manifest(write(), registry=registry)
+    assert isinstance(resolved, ResolvedManifest)
+    assert resolved.manifest.name == "tiny-cartpole" and resolved.manifest.seed == 3
+    assert resolved.manifest.world_model.ensemble.members == 3
+    assert resolved.manifest.world_model.ensemble.holdout == 0
+    agent = resolved.params_of("agent")
+    assert isinstance(agent, RecurrentPPOParams)
+    assert agent.total_timesteps == 1000 and agent.lr == RecurrentPPOParams().lr
+    assert isinstance(resolved.params_of("dataset").ppo, CurationPPOParams)
+    assert resolved.params_of("sampler").model_dump() == {}
+    assert set(resolved.components) == set(STAGE_KINDS)
+    assert resolved.components["world_model"].name == "mlp"
+    assert resolved.source is not None and resolved.source.name == "m.yaml"
+
+
+def test_unknown_field_suggests_the_close_name(write, registry):
+    path = write(**r("{total_timesteps: 1000}", "{total_timesteps: 1000, lrr: 0.1}"))
+    assert problems_of(path, registry) == ["agent.params.lrr: unknown field (did you mean 'lr'?)"]
+
+
+def test_unknown_field_without_a_close_name_has_no_hint(write, registry):
+    path = write(**r("{total_timesteps: 1000}", "{total_timesteps: 1000, zzzzzz: 1}"))
+    assert problems_of(path, registry) == ["agent.params.zzzzzz: unknown field"]
+
+
+def test_unknown_field_deep_in_nested_params(write, registry):
+    path = write(**r("checkpoints: 4}", "checkpoints: 4, ppo: {gama: 0.9}}"))
+    assert problems_of(path, registry) == [
+        "dataset.params.ppo.gama: unknown field (did you mean 'gamma'?)"
+    ]
+
+
+def test_wrong_type_keeps_pydantic_message(write, registry):
+    path = write(**r("{total_timesteps: 1000}", "{total_timesteps: 1000, lr: fast}"))
+    [problem] = problems_of(path, registry)
+    assert problem.startswith("agent.params.lr: Input should be a valid number")
+    assert "'fast'" in problem
+
+
+def test_list_items_are_addressed_by_index(write, registry):
+    path = write(**r("{epochs: 1}", "{epochs: 1, hidden_sizes: [64, wide]}"))
+    [problem] = problems_of(path, registry)
+    assert problem.startswith("world_model.params.hidden_sizes[1]: Input should be a valid integer")
+
+
+def test_missing_stage(write, registry):
+    text = VALID.replace("dataset:\n  plugin: curated\n  params: {transitions: 2000, checkpoints: 4}\n", "")
+    assert problems_of(write(text), registry) == ["dataset: field required"]
+
+
+def test_stage_that_is_not_a_mapping(write, registry):
+    assert problems_of(write(**r("  plugin: dr\n", "  - dr\n")), registry) == [
+        "sampler: expected a mapping like {plugin: NAME, params: {...}} (got ['dr'])"
+    ]
+
+
+def test_missing_plugin_key(write, registry):
+    assert problems_of(write(**r("  plugin: dr\n", "  params: {}\n")), registry) == [
+        "sampler.plugin: field required"
+    ]
+
+
+def test_unknown_plugin_lists_the_available_ones(write, registry):
+    path = write(**r("plugin: dr", "plugin: plr"))
+    assert problems_of(path, registry) == ["sampler.plugin: unknown sampler 'plr' (available: dr)"]
+
+
+def test_unknown_top_level_key(write, registry):
+    path = write(**r("seed: 3\n", "seed: 3\nsede: 4\n"))
+    assert problems_of(path, registry) == ["sede: unknown field (did you mean 'seed'?)"]
+
+
+def test_ensemble_fields_are_checked(write, registry):
+    path = write(**r("{members: 3}", "{members: 0, holdot: 1}"))
+    assert problems_of(path, registry) == [
+        "world_model.ensemble.members: Input should be greater than or equal to 1 (got 0)",
+        "world_model.ensemble.holdot: unknown field (did you mean 'holdout'?)",
+    ]
+    path = write(**r("{members: 3}", "{members: 3, holdout: 3}"))
+    assert problems_of(path, registry) == [
+        "world_model.ensemble: holdout (3) must be less than members (3)"
+    ]
+
+
+def test_bad_name_is_reported(write, registry):
+    [problem] = problems_of(write(**r("name: tiny-cartpole", "name: tiny cartpole")), registry)
+    assert problem.startswith("name: String should match pattern")
+
+
+def test_several_problems_are_reported_at_once_in_manifest_order(write, registry):
+    path = write(**{
+        "seed: 3\n": "seed: many\n",
+        "plugin: dr": "plugin: plr",
+        "{total_timesteps: 1000}": "{total_timesteps: 1000, lrr: 0.1}",
+        "{episodes: 5}": "{episodes: 0}",
+    })
+    problems = problems_of(path, registry)
+    assert [p.split(":")[0] for p in problems] == [
+        "seed", "sampler.plugin", "agent.params.lrr", "evaluate.params.episodes"
+    ]
+    assert str(ManifestError(problems)) == "\n".join(problems)
+
+
+def test_empty_params_mean_defaults(write, registry):
+    resolved = load_manifest(write(**r("  params: {episodes: 5}\n", "  params:\n")), registry=registry)
+    assert resolved.params_of("evaluate").episodes == 50
+
+
+def test_interpolation_is_resolved(write, registry):
+    path = write(**r("{episodes: 5}", "{episodes: '${dataset.params.checkpoints}'}"))
+    resolved = load_manifest(path, registry=registry)
+    assert resolved.params_of("evaluate").episodes == 4
+    assert resolved.data["evaluate"]["params"]["episodes"] == 4
+
+
+def test_broken_interpolation_names_the_path(write, registry):
+    path = write(**r("{episodes: 5}", "{episodes: '${dataset.params.chekpoints}'}"))
+    [problem] = problems_of(path, registry)
+    assert problem.startswith(
+        "evaluate.params.episodes: cannot resolve interpolation ${dataset.params.chekpoints}: "
+    )
+    assert "chekpoints" in problem.split(": ", 2)[2]
+
+
+def test_missing_value_marker_is_reported(write, registry):
+    [problem] = problems_of(write(**r("{episodes: 5}", "\n    episodes: ???")), registry)
+    assert problem == "evaluate.params.episodes: missing value (???)"
+
+
+def test_overrides_are_applied_and_typed(write, registry):
+    resolved = load_manifest(
+        write(), ["agent.params.lr=1e-3", "seed=7", "world_model.ensemble.members=5"],
+        registry=registry,
+    )
+    assert resolved.params_of("agent").lr == pytest.approx(1e-3)
+    assert isinstance(resolved.data["agent"]["params"]["lr"], float)
+    assert resolved.manifest.seed == 7
+    assert resolved.manifest.world_model.ensemble.members == 5
+
+
+def test_overrides_feed_interpolations(write, registry):
+    path = write(**r("{episodes: 5}", "{episodes: '${dataset.params.checkpoints}'}"))
+    resolved = load_manifest(path, ["dataset.params.checkpoints=9"], registry=registry)
+    assert resolved.params_of("evaluate").episodes == 9
+
+
+def test_bad_override_is_named(write, registry):
+    problems = problems_of(write(), registry, ["agent.params.lr", "seed=[1,"])
+    assert problems[0].startswith("override 'agent.params.lr': expected KEY=VALUE")
+    assert problems[1].startswith("override 'seed=[1,': cannot parse the value")
+
+
+def test_override_typo_is_an_unknown_field(write, registry):
+    assert problems_of(write(), registry, ["agent.params.lrr=1e-3"]) == [
+        "agent.params.lrr: unknown field (did you mean 'lr'?)"
+    ]
+
+
+def test_missing_file(tmp_path, registry):
+    path = tmp_path / "nope.yaml"
+    assert problems_of(path, registry) == [f"{path}: no such manifest file"]
+
+
+def test_yaml_syntax_error_names_file_and_line(write, registry):
+    path = write("name: x\nenv: {plugin: gymnax\nseed: 1\n")
+    [problem] = problems_of(path, registry)
+    assert problem.startswith(f"{path}: line 3")
+    assert "YAML syntax error" in problem
+
+
+def test_duplicate_key_is_a_yaml_error(write, registry):
+    [problem] = problems_of(write("name: a\nname: b\n"), registry)
+    assert "duplicate key" in problem and "line 2" in problem
+
+
+def test_top_level_must_be_a_mapping(write, registry):
+    [problem] = problems_of(write("- a\n- b\n"), registry)
+    assert problem.endswith("a manifest must be a mapping of keys to values, got a list")
+
+
+def test_to_yaml_round_trips(write, registry):
+    path = write(**r("{episodes: 5}", "{episodes: '${dataset.params.checkpoints}'}"))
+    resolved = load_manifest(path, ["agent.params.lr=1e-3"], registry=registry)
+    text = resolved.to_yaml()
+    assert "${" not in text  # saved resolved: a run directory must not depend on its source
+    assert OmegaConf.to_container(OmegaConf.create(text)) == resolved.data
+    again = write(text, name="again.yaml")
+    assert load_manifest(again, registry=registry).data == resolved.data
+
+
+def test_json_schema_constrains_params_per_plugin(registry):
+    schema = manifest_json_schema(registry)
+    assert schema["$schema"].endswith("2020-12/schema")
+    assert set(Manifest.model_fields) <= set(schema["properties"])
+    assert schema["additionalProperties"] is False
+    defs = schema["$defs"]
+    for stage, kind in STAGE_KINDS.items():
+        stage_schema = schema["properties"][stage]
+        assert stage_schema["properties"]["plugin"]["enum"] == registry.names(kind)
+        branches = {b["if"]["properties"]["plugin"]["const"]: b["then"] for b in stage_schema["allOf"]}
+        assert set(branches) == set(registry.names(kind))
+        for then in branches.values():
+            ref = then["properties"]["params"]["$ref"]
+            assert ref.startswith("#/$defs/") and ref.removeprefix("#/$defs/") in defs
+    agent = schema["properties"]["agent"]["allOf"][0]["then"]["properties"]["params"]["$ref"]
+    agent_def = defs[agent.removeprefix("#/$defs/")]
+    assert agent_def["additionalProperties"] is False and "lr" in agent_def["properties"]
+    # A nested model is shared through $defs, and every $ref points at an existing def.
+    refs: list[str] = []
+
+    def collect(node):
+        if isinstance(node, dict):
+            refs.extend(v for k, v in node.items() if k == "$ref")
+            for v in node.values():
+                collect(v)
+        elif isinstance(node, list):
+            for v in node:
+                collect(v)
+
+    collect(schema)
+    assert refs and all(ref.removeprefix("#/$defs/") in defs for ref in refs)
+    assert "ensemble" in schema["properties"]["world_model"]["properties"]
+    # `dataset: file` has a required `path`, so its params must be present.
+    file_then = next(b["then"] for b in schema["properties"]["dataset"]["allOf"]
+                     if b["if"]["properties"]["plugin"]["const"] == "file")
+    assert file_then["required"] == ["params"]
