@@ -39,7 +39,7 @@ def powerkit_register(registry) -> None:
     )
     registry.add(
         "agent", "ppo_rnn", params=config.RecurrentPPOParams,
-        factory="powerkit.agents.ppo.train:train_power_agent",
+        factory="powerkit.agents.ppo.power:train_power_agent",
         description="PPO with a GRU actor-critic, trained inside the world-model ensemble.",
     )
     registry.add(

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class Params(BaseModel):
@@ -31,7 +31,7 @@ class PPOParams(Params):
     """PPO hyperparameters. Defaults follow the paper's Table 7 (CartPole column)."""
 
     total_timesteps: int = Field(500_000, ge=1, description="Env steps over the whole run.")
-    num_envs: int = Field(32, ge=1, description="Parallel envs stepped in one scan step.")
+    num_envs: int = Field(4, ge=1, description="Parallel envs stepped in one scan step.")
     num_steps: int = Field(128, ge=1, description="Rollout length per update.")
     update_epochs: int = Field(4, ge=1)
     num_minibatches: int = Field(4, ge=1, description="Minibatches per epoch (split over envs).")
@@ -52,18 +52,37 @@ class PPOParams(Params):
 
 
 class RecurrentPPOParams(PPOParams):
-    """PPO with a GRU actor-critic; the hidden state is reset at episode starts."""
+    """PPO with a GRU actor-critic; the hidden state is reset at episode starts.
+
+    More envs per scan step than the paper's 4 (with a higher learning rate): on a CPU the
+    GRU's backprop-through-time dominates and batches of one env waste it.
+    """
+
+    num_envs: int = Field(64, ge=1)
+    num_steps: int = Field(64, ge=1)
+    lr: float = Field(1e-3, gt=0)
+    total_timesteps: int = Field(1_000_000, ge=1)
 
 
 class CurationPPOParams(PPOParams):
-    """The feed-forward PPO that produces behaviour checkpoints for curation."""
+    """The feed-forward PPO that produces behaviour checkpoints for curation.
 
-    total_timesteps: int = 300_000
-    num_envs: int = 16
-    num_steps: int = 128
-    lr: float = 2.5e-3
-    hidden_size: int = 64
-    log_chunks: int = Field(10, ge=1, description="Checkpoints are taken at chunk boundaries.")
+    Its training is cut into ``checkpoints - 1`` equal chunks; the policy after each chunk
+    (and the random initial one) is a behaviour policy, so ``log_chunks`` is not accepted.
+    """
+
+    @model_validator(mode="after")
+    def _no_log_chunks(self):
+        if "log_chunks" in self.model_fields_set:
+            raise ValueError("log_chunks is set by dataset.params.checkpoints for curation; remove it")
+        return self
+
+    total_timesteps: int = Field(200_000, ge=1)
+    num_envs: int = Field(16, ge=1)
+    num_steps: int = Field(128, ge=1)
+    lr: float = Field(5e-4, gt=0)
+    hidden_size: int = Field(64, ge=1)
+    log_chunks: int = Field(20, ge=1)
 
 
 # --- dataset ----------------------------------------------------------------------------
@@ -112,3 +131,4 @@ class DRParams(Params):
 
 class RealEnvEvalParams(Params):
     episodes: int = Field(50, ge=1, description="Real-env episodes, vmapped.")
+    deterministic: bool = Field(True, description="Act greedily (the policy's mode) instead of sampling.")

@@ -75,7 +75,6 @@ def plan_ppo(cfg: PPOParams) -> PPOPlan:
     # Equal chunks keep one compiled program; the total is rounded up to a whole chunk.
     num_chunks = min(cfg.log_chunks, num_updates)
     updates_per_chunk = math.ceil(num_updates / num_chunks)
-    num_chunks = math.ceil(num_updates / updates_per_chunk)
     return PPOPlan(steps_per_update, updates_per_chunk, num_chunks)
 
 

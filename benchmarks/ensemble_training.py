@@ -1,0 +1,167 @@
+"""Seconds per epoch of world-model ensemble training: vmapped over members vs a Python loop.
+
+Uses the real training code (``powerkit.worldmodels.train.make_epoch``) with the default
+CartPole model from ``MLPWorldModelParams`` on synthetic data, and relates the vmapped
+throughput to the rate of one large float32 matmul measured in the same process.
+
+    .venv/bin/python benchmarks/ensemble_training.py            # full (minutes on 2 CPU cores)
+    .venv/bin/python benchmarks/ensemble_training.py --quick    # smoke check
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from powerkit.config import MLPWorldModelParams
+from powerkit.worldmodels.mlp import MLPSpec, init_member
+from powerkit.worldmodels.train import ArrayData, make_epoch, member_keys_for
+
+try:
+    from rich.console import Console
+    from rich.table import Table
+except ImportError:  # plain text fallback
+    Console = Table = None
+
+
+def median_time(fn: Callable[[], object], repeats: int) -> tuple[float, list[float]]:
+    """One warm-up call (compiles), then ``repeats`` timed calls; each result is blocked on."""
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times
+
+
+def matmul_gflops(n: int, repeats: int) -> float:
+    ka, kb = jax.random.split(jax.random.key(123))
+    a = jax.random.normal(ka, (n, n), jnp.float32)
+    b = jax.random.normal(kb, (n, n), jnp.float32)
+    mm = jax.jit(lambda a, b: a @ b)
+    t, _ = median_time(lambda: mm(a, b), repeats)
+    return 2 * n**3 / t / 1e9
+
+
+def epoch_flops(spec: MLPSpec, rows_used: int, members: int) -> float:
+    """2*in*out per layer and row forward, x3 for forward+backward, x rows used, x members."""
+    per_row = sum(2 * i * o for i, o in zip(spec.sizes[:-1], spec.sizes[1:]))
+    return 3.0 * per_row * rows_used * members
+
+
+def print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
+    if Table is not None:
+        table = Table(title=title)
+        for c in columns:
+            table.add_column(c, justify="right")
+        for r in rows:
+            table.add_row(*r)
+        Console(width=max(120, Console().width)).print(table)
+        return
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(columns)]
+    print(title)
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
+    for r in rows:
+        print("  ".join(x.rjust(w) for x, w in zip(r, widths)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny sizes for a smoke check")
+    ap.add_argument("--json", metavar="PATH", help="also write the summary JSON here")
+    ap.add_argument("--rows", type=int, default=None, help="dataset rows N (default 90000; quick 4096)")
+    ap.add_argument("--members", type=int, nargs="+", default=None, help="ensemble sizes (default 1 5 10 25; quick 1 5)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed repeats per measurement (default 3; quick 2)")
+    ap.add_argument("--matmul-n", type=int, default=None, help="matmul size (default 2048; quick 512)")
+    args = ap.parse_args()
+
+    rows = args.rows or (4096 if args.quick else 90_000)
+    member_counts = args.members or ([1, 5] if args.quick else [1, 5, 10, 25])
+    repeats = args.repeats or (2 if args.quick else 3)
+    n_mm = args.matmul_n or (512 if args.quick else 2048)
+
+    cfg = MLPWorldModelParams()
+    spec = MLPSpec(obs_dim=4, num_actions=2, hidden_sizes=tuple(cfg.hidden_sizes), activation=cfg.activation)
+    batch_size = cfg.batch_size
+    n_batches = rows // batch_size
+    rows_used = n_batches * batch_size
+
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform} ({jax.devices()}); "
+          f"model {list(spec.sizes)} ({spec.activation}), batch {batch_size}, rows {rows} "
+          f"({n_batches} minibatches, {rows_used} rows used per epoch), repeats {repeats}")
+
+    mm_rate = matmul_gflops(n_mm, repeats=max(repeats, 5))
+    print(f"float32 matmul {n_mm}x{n_mm}: {mm_rate:.1f} GFLOP/s")
+
+    kx, ky, kmodel = jax.random.split(jax.random.key(0), 3)
+    data = ArrayData(
+        x=jax.random.normal(kx, (rows, spec.in_dim), jnp.float32),
+        y=jax.random.normal(ky, (rows, spec.out_dim), jnp.float32),
+    )
+    target_std = jnp.ones((spec.out_dim,), jnp.float32)
+    tx = optax.adam(cfg.lr)
+    # One jitted function; it retraces per leading member axis M (M members, or 1 for the loop).
+    epoch_fn = jax.jit(make_epoch(spec, tx, batch_size, rows))
+
+    results = []
+    for m in member_counts:
+        init_keys, data_keys = member_keys_for(kmodel, m)
+        layers = jax.vmap(lambda k: init_member(spec, k))(init_keys)
+        opt_state = jax.vmap(tx.init)(layers)
+
+        vmapped_s, _ = median_time(lambda: epoch_fn(layers, opt_state, data_keys, 0, data, target_std), repeats)
+
+        # The loop: each member alone, as a stack of one, through the M=1 program.
+        singles = [
+            (jax.tree.map(lambda p: p[i : i + 1], layers), jax.tree.map(lambda p: p[i : i + 1], opt_state),
+             data_keys[i : i + 1])
+            for i in range(m)
+        ]
+        jax.block_until_ready(singles)
+
+        def loop():
+            return [epoch_fn(l, o, k, 0, data, target_std) for l, o, k in singles]
+
+        loop_s, _ = median_time(loop, repeats)
+
+        flops = epoch_flops(spec, rows_used, m)
+        gflops = flops / vmapped_s / 1e9
+        results.append({
+            "members": m, "vmapped_s": vmapped_s, "loop_s": loop_s, "speedup": loop_s / vmapped_s,
+            "gflops": gflops, "fraction_of_matmul": gflops / mm_rate,
+            "loop_gflops": flops / loop_s / 1e9, "gflop_per_epoch": flops / 1e9,
+        })
+        print(f"  M={m}: vmapped {vmapped_s:.3f}s, loop {loop_s:.3f}s", flush=True)
+
+    print_table(
+        f"World-model ensemble training, s/epoch (rows {rows}, batch {batch_size}, model {list(spec.sizes)})",
+        ["members", "GFLOP/epoch", "vmapped s/epoch", "loop s/epoch", "loop/vmapped",
+         "vmapped GFLOP/s", "of matmul rate"],
+        [[str(r["members"]), f"{r['gflop_per_epoch']:.1f}", f"{r['vmapped_s']:.3f}", f"{r['loop_s']:.3f}",
+          f"{r['speedup']:.2f}x", f"{r['gflops']:.1f}", f"{r['fraction_of_matmul']:.0%}"] for r in results],
+    )
+    print(f"matmul reference: float32 {n_mm}x{n_mm} at {mm_rate:.1f} GFLOP/s")
+
+    summary = {
+        "benchmark": "ensemble_training", "quick": args.quick, "platform": jax.devices()[0].platform,
+        "matmul_n": n_mm, "matmul_gflops": mm_rate, "rows": rows, "rows_used": rows_used,
+        "model": list(spec.sizes), "activation": spec.activation, "batch_size": batch_size,
+        "repeats": repeats, "results": results,
+    }
+    line = json.dumps(summary)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(line + "\n")
+    print(line)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,217 @@
+"""Env-steps/s of recurrent (GRU) PPO on the real CartPole-v1 (gymnax), and its learning curve.
+
+Two settings, measured in one process with the real training code
+(``powerkit.agents.ppo.train.make_ppo`` / ``make_chunk``):
+
+  (a) PureJaxRL ``ppo_rnn``: 4 envs x 128 steps, 4 epochs x 4 minibatches, GRU 128, lr 2.5e-4
+  (b) our defaults, ``powerkit.config.RecurrentPPOParams()``
+
+Both train for the same total env steps in chunks of the same env-step count, so their
+learning curves line up at matched env steps. Throughput is the median time of the training
+chunks (after one discarded warm-up chunk from the same initial state, which compiles).
+The share of time in the update (backprop through time) vs the rollout is *estimated* from a
+second config with ``update_epochs=1`` (train.py has no rollout-only entry point): with
+t(E) = R + E*u, u = (t(E) - t(1)) / (E - 1).
+
+    .venv/bin/python benchmarks/ppo_throughput.py            # full (minutes on 2 CPU cores)
+    .venv/bin/python benchmarks/ppo_throughput.py --quick    # smoke check
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
+from powerkit.agents.ppo.train import make_chunk, make_network, make_ppo, summarise_chunk
+from powerkit.config import GymnaxEnvParams, PPOParams, RecurrentPPOParams
+from powerkit.envs.gymnax_env import make_env
+
+try:
+    from rich.console import Console
+    from rich.table import Table
+except ImportError:  # plain text fallback
+    Console = Table = None
+
+PUREJAXRL_REFERENCE_SPS = 3100.0  # PureJaxRL's own ppo_rnn script, measured on this CPU
+
+PUREJAXRL_PPO_RNN = dict(num_envs=4, num_steps=128, update_epochs=4, num_minibatches=4, hidden_size=128, lr=2.5e-4)
+
+
+def print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
+    if Table is not None:
+        table = Table(title=title)
+        for c in columns:
+            table.add_column(c, justify="right")
+        for r in rows:
+            table.add_row(*r)
+        Console(width=max(150, Console().width)).print(table)
+        return
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(columns)]
+    print(title)
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
+    for r in rows:
+        print("  ".join(x.rjust(w) for x, w in zip(r, widths)))
+
+
+def finite_or_none(x):
+    """Strict JSON: NaN (a chunk with no finished episode) becomes null."""
+    if isinstance(x, dict):
+        return {k: finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_or_none(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def with_fields(cfg: PPOParams, **fields) -> PPOParams:
+    return type(cfg).model_validate({**cfg.model_dump(), **fields})
+
+
+def build_chunk(cfg: PPOParams, real_env, updates_per_chunk: int):
+    env = GymnaxBatchEnv(real_env, cfg.num_envs)
+    init, update = make_ppo(cfg, env, make_network(cfg, real_env.num_actions, recurrent=True))
+    return jax.jit(init), jax.jit(make_chunk(update, updates_per_chunk))
+
+
+def train_timed(cfg: PPOParams, real_env, updates_per_chunk: int, num_chunks: int, seed: int):
+    """Warm-up chunk (discarded), then the training run itself chunk by chunk, each timed."""
+    init, chunk = build_chunk(cfg, real_env, updates_per_chunk)
+    state0 = jax.block_until_ready(init(jax.random.PRNGKey(seed)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(chunk(state0))  # compile + one run; its result is thrown away
+    warmup_s = time.perf_counter() - t0
+    chunk_steps = updates_per_chunk * cfg.num_envs * cfg.num_steps
+    state, times, curve = state0, [], []
+    for i in range(num_chunks):
+        t0 = time.perf_counter()
+        state, metrics = jax.block_until_ready(chunk(state))
+        times.append(time.perf_counter() - t0)
+        s = summarise_chunk(jax.device_get(metrics))  # sums episode_return_sum / episodes over the chunk
+        curve.append({"env_steps": (i + 1) * chunk_steps, "episode_return_mean": s["episode_return_mean"],
+                      "episodes": s["episodes"], "loss_total": s["loss/total"]})
+    return {"warmup_s": warmup_s, "chunk_times_s": times, "chunk_s": statistics.median(times),
+            "sps": chunk_steps / statistics.median(times), "curve": curve}
+
+
+def time_chunks(cfg: PPOParams, real_env, updates_per_chunk: int, repeats: int, seed: int) -> float:
+    """Median seconds of one chunk (after a warm-up call), always from the same state."""
+    init, chunk = build_chunk(cfg, real_env, updates_per_chunk)
+    state0 = jax.block_until_ready(init(jax.random.PRNGKey(seed)))
+    jax.block_until_ready(chunk(state0))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(chunk(state0))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny run for a smoke check")
+    ap.add_argument("--json", metavar="PATH", help="also write the summary JSON here")
+    ap.add_argument("--steps", type=int, default=None, help="env steps per setting (default 500000; quick 20000)")
+    ap.add_argument("--chunks", type=int, default=None, help="about this many chunks (default 10; quick 4)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed repeats of the update_epochs=1 config (default 3; quick 2)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    steps = args.steps or (20_000 if args.quick else 500_000)
+    chunks_wanted = args.chunks or (4 if args.quick else 10)
+    repeats = args.repeats or (2 if args.quick else 3)
+
+    real_env = make_env(GymnaxEnvParams())
+    settings = {
+        "a": ("PureJaxRL ppo_rnn", PPOParams(**PUREJAXRL_PPO_RNN)),
+        "b": ("RecurrentPPOParams()", RecurrentPPOParams()),
+    }
+    # Chunks of the same env-step count for both settings: a multiple of both update sizes.
+    spu = {k: c.num_envs * c.num_steps for k, (_, c) in settings.items()}
+    unit = math.lcm(*spu.values())
+    units_per_chunk = max(1, round(steps / (chunks_wanted * unit)))
+    chunk_steps = units_per_chunk * unit
+    num_chunks = max(1, round(steps / chunk_steps))
+    total = num_chunks * chunk_steps
+    # total_timesteps sets the lr annealing horizon: make it the run's actual length.
+    settings = {k: (n, with_fields(c, total_timesteps=total)) for k, (n, c) in settings.items()}
+
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; env {real_env.env_id}; "
+          f"{total} env steps per setting (asked {steps}) in {num_chunks} chunks of {chunk_steps}")
+    for k, (name, c) in settings.items():
+        print(f"  ({k}) {name}: num_envs={c.num_envs} num_steps={c.num_steps} update_epochs={c.update_epochs} "
+              f"num_minibatches={c.num_minibatches} hidden_size={c.hidden_size} lr={c.lr} "
+              f"anneal_lr={c.anneal_lr} activation={c.activation}; {chunk_steps // spu[k]} updates per chunk")
+
+    out = {}
+    for k, (name, cfg) in settings.items():
+        upc = chunk_steps // spu[k]
+        print(f"({k}) training ...", flush=True)
+        run = train_timed(cfg, real_env, upc, num_chunks, args.seed)
+        print(f"({k}) timing update_epochs=1 ...", flush=True)
+        t_e = run["chunk_s"]
+        t_1 = time_chunks(with_fields(cfg, update_epochs=1), real_env, upc, repeats, args.seed)
+        e = cfg.update_epochs
+        per_epoch = (t_e - t_1) / (e - 1) if e > 1 else float("nan")
+        update_share = e * per_epoch / t_e  # unclamped: outside [0, 1] means the linear model failed
+        out[k] = {
+            "name": name, "config": cfg.model_dump(), "updates_per_chunk": upc,
+            "env_steps_per_s": run["sps"], "chunk_s": t_e, "chunk_times_s": run["chunk_times_s"],
+            "warmup_chunk_s": run["warmup_s"],
+            "chunk_s_update_epochs_1": t_1, "env_steps_per_s_update_epochs_1": chunk_steps / t_1,
+            "update_share_est": update_share, "rollout_share_est": 1 - update_share,
+            "curve": run["curve"],
+        }
+        print(f"({k}) {run['sps']:.0f} env-steps/s", flush=True)
+
+    a, b = out["a"], out["b"]
+    print_table(
+        f"Recurrent PPO on real {real_env.env_id}: throughput (median of {num_chunks} chunks of {chunk_steps} env steps)",
+        ["setting", "env-steps/s", "s/chunk", "warm-up chunk s", "env-steps/s (1 epoch)",
+         "update share (est.)", "rollout+GAE share (est.)"],
+        [[f"({k}) {r['name']}", f"{r['env_steps_per_s']:.0f}", f"{r['chunk_s']:.2f}", f"{r['warmup_chunk_s']:.2f}",
+          f"{r['env_steps_per_s_update_epochs_1']:.0f}", f"{r['update_share_est']:.0%}",
+          f"{r['rollout_share_est']:.0%}"] for k, r in out.items()],
+    )
+    print("update/rollout shares are estimated from t(E)=R+E*u with the same config at update_epochs=1 "
+          "(R: rollout, GAE, overheads; u: one epoch of minibatch BPTT updates), not measured directly.")
+    for k, r in out.items():
+        if not 0.0 <= r["update_share_est"] <= 1.0:
+            print(f"  ({k}): the estimate is outside [0, 1] (t(E) > E*t(1) or t(E) < t(1)): timing noise or a "
+                  "non-linear cost swamps the rollout's share; use longer chunks / a quiet machine")
+    print_table(
+        "Mean episode return per chunk (episode_return_sum / episodes over the chunk's updates)",
+        ["env steps", "(a) return", "(a) episodes", "(b) return", "(b) episodes"],
+        [[str(ca["env_steps"]), f"{ca['episode_return_mean']:.1f}", f"{ca['episodes']:.0f}",
+          f"{cb['episode_return_mean']:.1f}", f"{cb['episodes']:.0f}"] for ca, cb in zip(a["curve"], b["curve"])],
+    )
+    ratio_ab = b["env_steps_per_s"] / a["env_steps_per_s"]
+    ratio_ref = b["env_steps_per_s"] / PUREJAXRL_REFERENCE_SPS
+    print(f"(b)/(a) env-steps/s: {ratio_ab:.2f}x; (b) / PureJaxRL's own script ({PUREJAXRL_REFERENCE_SPS:.0f}/s): "
+          f"{ratio_ref:.2f}x; (a) / reference: {a['env_steps_per_s'] / PUREJAXRL_REFERENCE_SPS:.2f}x")
+
+    summary = {
+        "benchmark": "ppo_throughput", "quick": args.quick, "platform": jax.devices()[0].platform,
+        "env": real_env.env_id, "total_env_steps": total, "chunk_env_steps": chunk_steps, "chunks": num_chunks,
+        "purejaxrl_reference_sps": PUREJAXRL_REFERENCE_SPS,
+        "a_env_steps_per_s": a["env_steps_per_s"], "b_env_steps_per_s": b["env_steps_per_s"],
+        "b_over_a": ratio_ab, "b_over_reference": ratio_ref,
+        "a_over_reference": a["env_steps_per_s"] / PUREJAXRL_REFERENCE_SPS,
+        "settings": out,
+    }
+    line = json.dumps(finite_or_none(summary))
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(line + "\n")
+    print(line)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,204 @@
+"""The stages dataset → world_models → agent → evaluate, and the run directory.
+
+Each finished stage leaves its output in the run directory (dataset.npz, ensemble and
+agent checkpoints) and is recorded in ``stages.json``; running the same manifest again
+with ``--out`` on that directory resumes after the last finished stage.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from powerkit.errors import PowerkitError
+from powerkit.manifest import ResolvedManifest
+from powerkit.rundir import RunLogger, atomic_write_text, load_checkpoint, save_checkpoint, write_json
+
+STAGES = ("dataset", "world_models", "agent", "evaluate")
+console = Console(stderr=True)
+
+
+@dataclass
+class StageContext:
+    """What a component's factory gets besides its params."""
+
+    env: Any  # the real env adapter
+    key: jax.Array
+    run_dir: Path
+    logger: RunLogger
+    progress: Progress | None = None
+
+    def progress_callback(self, stage: str, total: int | None) -> Callable[..., None]:
+        """``fn(i, metrics, step=i)``: logs ``metrics`` and advances a progress bar to ``i + 1``."""
+        task = self.progress.add_task(stage, total=total) if self.progress is not None else None
+
+        def report(i: int, metrics: dict, step: int | None = None) -> None:
+            self.logger.log(stage.split(":")[0], i + 1 if step is None else step, metrics)
+            if task is not None:
+                self.progress.update(task, completed=i + 1)
+
+        return report
+
+
+def new_run_dir(name: str, root: Path = Path("runs")) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_dir = root / name / stamp
+    n = 1
+    while run_dir.exists():
+        run_dir = root / name / f"{stamp}-{n}"
+        n += 1
+    return run_dir
+
+
+def prepare_run_dir(resolved: ResolvedManifest, out: Path | None) -> Path:
+    run_dir = Path(out) if out is not None else new_run_dir(resolved.manifest.name)
+    manifest_text = resolved.to_yaml()
+    existing = run_dir / "manifest.yaml"
+    if existing.exists() and existing.read_text() != manifest_text:
+        raise PowerkitError(
+            f"{run_dir} holds a run of a different manifest; choose another --out, or delete it to start over"
+        )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(existing, manifest_text)
+    return run_dir
+
+
+class StageRecord:
+    """``stages.json``: which stages finished and how long they took (for resume and timings)."""
+
+    def __init__(self, run_dir: Path):
+        self.path = run_dir / "stages.json"
+        self.data: dict[str, dict] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def done(self, stage: str) -> bool:
+        return stage in self.data
+
+    def finish(self, stage: str, seconds: float, **extra) -> None:
+        self.data[stage] = {"seconds": seconds, **extra}
+        write_json(self.path, self.data)
+
+    def seconds(self, stage: str) -> float:
+        return self.data[stage]["seconds"]
+
+
+def run_pipeline(resolved: ResolvedManifest, out: Path | None = None, show_progress: bool = True) -> Path:
+    """Run every stage of ``resolved`` and return the run directory."""
+    run_dir = prepare_run_dir(resolved, out)
+    record = StageRecord(run_dir)
+    logger = RunLogger(run_dir)
+    m = resolved.manifest
+    root_key = jax.random.PRNGKey(m.seed)
+    stage_key = {s: jax.random.fold_in(root_key, i) for i, s in enumerate(STAGES)}
+    progress = Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        console=console, disable=not show_progress,
+    )
+    env = resolved.components["env"].load()(resolved.params_of("env"))
+    ctx = StageContext(env=env, key=root_key, run_dir=run_dir, logger=logger, progress=progress)
+
+    def timed(stage: str, fn: Callable[[StageContext], Any]) -> Any:
+        start = time.perf_counter()
+        result = fn(dataclasses.replace(ctx, key=stage_key[stage]))
+        return result, time.perf_counter() - start
+
+    with progress, contextlib.closing(logger):
+        # --- dataset
+        from powerkit.data.transitions import Transitions
+
+        dataset_path = run_dir / "dataset.npz"
+        if record.done("dataset") and dataset_path.exists():
+            dataset = Transitions.load(dataset_path)
+        else:
+            factory = resolved.components["dataset"].load()
+            dataset, secs = timed("dataset", lambda c: factory(resolved.params_of("dataset"), c))
+            dataset.save(dataset_path)
+            record.finish("dataset", secs)
+
+        # --- world models
+        from powerkit.worldmodels.checkpoint import load_ensemble, save_ensemble
+
+        if record.done("world_models"):
+            ensemble = load_ensemble(run_dir, env)
+        else:
+            factory = resolved.components["world_model"].load()
+            ensemble, secs = timed("world_models", lambda c: factory(
+                resolved.params_of("world_model"), m.world_model.ensemble, c, dataset))
+            save_ensemble(run_dir, ensemble)
+            record.finish("world_models", secs)
+
+        # --- agent
+        from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
+
+        agent_params = resolved.params_of("agent")
+        sampler = resolved.components["sampler"].load()(resolved.params_of("sampler"))
+        wm_env = WorldModelEnv(
+            ensemble.spec, WorldModelEnvParams(ensemble.params, jax.numpy.asarray(dataset.start_obs)),
+            env.termination_fn, env.max_steps, env.observation_space(), env.action_space(),
+        )
+        batch_env = EnsembleBatchEnv(wm_env, sampler, agent_params.num_envs)
+        from powerkit.agents.ppo.checkpoint import load_agent, save_agent
+
+        if record.done("agent"):
+            agent = load_agent(run_dir, agent_params, env)
+        else:
+            factory = resolved.components["agent"].load()
+            agent, secs = timed("agent", lambda c: factory(agent_params, c, batch_env))
+            save_agent(run_dir, agent)
+            record.finish("agent", secs)
+
+        # --- evaluate
+        factory = resolved.components["evaluate"].load()
+        evaluation, secs = timed("evaluate", lambda c: factory(resolved.params_of("evaluate"), c, agent))
+        record.finish("evaluate", secs)
+        logger.log("evaluate", agent.plan.env_steps, {
+            "return_mean": evaluation["return_mean"], "random_return_mean": evaluation["random_return_mean"]})
+
+    results = build_results(resolved, dataset, ensemble, agent, evaluation, record)
+    write_json(run_dir / "results.json", results)
+    console.print(
+        f"[bold]{m.name}[/bold]: real-env return {evaluation['return_mean']:.1f} ± {evaluation['return_std']:.1f} "
+        f"over {evaluation['episodes']} episodes (random policy {evaluation['random_return_mean']:.1f})"
+    )
+    return run_dir
+
+
+def build_results(resolved, dataset, ensemble, agent, evaluation, record: StageRecord) -> dict:
+    train_loss, val_loss = np.asarray(ensemble.train_loss), np.asarray(ensemble.val_loss)
+    last = agent.history[-1] if agent.history else {}
+    return {
+        "name": resolved.manifest.name,
+        "seed": resolved.manifest.seed,
+        "dataset": {
+            "transitions": len(dataset),
+            "start_states": int(len(dataset.start_obs)),
+            "source": dataset.source,
+            "behavior_returns": dataset.behavior_returns,
+        },
+        "world_models": {
+            "members": ensemble.members,
+            "train_loss": train_loss.tolist(),
+            "val_loss": val_loss.tolist(),
+            "train_loss_mean": float(train_loss.mean()),
+            "val_loss_mean": float(val_loss.mean()),
+            "val_loss_median": float(np.median(val_loss)),
+        },
+        "agent": {
+            "env_steps": agent.plan.env_steps,
+            "in_model_return_mean": last.get("episode_return_mean"),
+            "sampler": resolved.manifest.sampler.plugin,
+            "level_visit_fraction": last.get("sampler/visit_fraction"),
+        },
+        "eval": evaluation,
+        "timings_s": {s: record.seconds(s) for s in STAGES if record.done(s)},
+    }

@@ -1,0 +1,44 @@
+"""Saving and restoring a trained ensemble: ``ensemble.msgpack`` plus ``world_models.json``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from powerkit.errors import PowerkitError
+from powerkit.rundir import load_checkpoint, save_checkpoint, write_json
+from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, Normalizer, init_layers
+from powerkit.worldmodels.train import TrainedEnsemble
+
+
+def save_ensemble(run_dir: Path, ensemble: TrainedEnsemble) -> None:
+    save_checkpoint(run_dir / "ensemble.msgpack", ensemble.params)
+    spec = ensemble.spec
+    write_json(run_dir / "world_models.json", {
+        "spec": {"obs_dim": spec.obs_dim, "num_actions": spec.num_actions,
+                 "hidden_sizes": list(spec.hidden_sizes), "activation": spec.activation},
+        "members": ensemble.members,
+        "history": ensemble.history,
+    })
+
+
+def load_ensemble(run_dir: Path, env) -> TrainedEnsemble:
+    meta_path = run_dir / "world_models.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise PowerkitError(f"{meta_path}: cannot be read ({exc}); delete the run's world_models entry "
+                            "in stages.json to retrain") from exc
+    s = meta["spec"]
+    spec = MLPSpec(s["obs_dim"], s["num_actions"], tuple(s["hidden_sizes"]), s["activation"])
+    members = int(meta["members"])
+    target = EnsembleParams(
+        init_layers(spec, jax.random.split(jax.random.PRNGKey(0), members)),
+        Normalizer(jnp.zeros(spec.obs_dim), jnp.ones(spec.obs_dim)),
+        Normalizer(jnp.zeros(spec.out_dim), jnp.ones(spec.out_dim)),
+    )
+    params = load_checkpoint(run_dir / "ensemble.msgpack", target)
+    return TrainedEnsemble(spec, params, members, meta["history"])

@@ -1,0 +1,170 @@
+"""`WorldModelEnv`: an ensemble member behind the gymnax env interface, and the batched,
+level-sampled env the POWER agent trains in.
+
+The ensemble is the env's *params* (as gymnax passes ``env_params``), so every function
+here is pure and the weights are arguments of the jitted program, not constants baked in.
+A transition never touches the real env: next observation and reward come from the
+member, termination from the env's known rule on the predicted observation, the time
+limit from a step counter.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from powerkit.agents.ppo.batch_env import RolloutSummary
+from powerkit.envs.termination import TerminationFn
+from powerkit.errors import PowerkitError
+from powerkit.samplers.base import LevelScores, Sampler
+from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, num_members, predict_member
+
+
+class WorldModelEnvParams(NamedTuple):
+    ensemble: EnsembleParams
+    start_obs: jax.Array  # [S, obs_dim] episode starts from the dataset
+
+
+class WorldModelState(NamedTuple):
+    obs: jax.Array
+    member: jax.Array  # the level this env is in now
+    time: jax.Array
+
+
+class WorldModelEnv:
+    """gymnax-style: ``reset(key, params)``, ``step(key, state, action, params)`` (six values)."""
+
+    def __init__(
+        self,
+        spec: MLPSpec,
+        params: WorldModelEnvParams,
+        termination_fn: TerminationFn | None,
+        max_steps: int,
+        observation_space: Any,
+        action_space: Any,
+    ):
+        if termination_fn is None:
+            raise PowerkitError("world_model: this env has no known termination function and a learned "
+                                "termination head is not available yet")
+        self.spec = spec
+        self._params = params
+        self.termination_fn = termination_fn
+        self.max_steps = max_steps
+        self._observation_space = observation_space
+        self._action_space = action_space
+        self.num_members = num_members(params.ensemble)
+
+    @property
+    def default_params(self) -> WorldModelEnvParams:
+        return self._params
+
+    def observation_space(self, params=None):
+        return self._observation_space
+
+    def action_space(self, params=None):
+        return self._action_space
+
+    def reset_to_member(self, key, member, params=None):
+        params = self._params if params is None else params
+        idx = jax.random.randint(key, (), 0, params.start_obs.shape[0])
+        obs = params.start_obs[idx]
+        return obs, WorldModelState(obs, jnp.asarray(member, jnp.int32), jnp.zeros((), jnp.int32))
+
+    def reset(self, key, params=None):
+        """A dataset start state in a uniformly random member (samplers choose otherwise)."""
+        k_obs, k_member = jax.random.split(key)
+        member = jax.random.randint(k_member, (), 0, self.num_members)
+        return self.reset_to_member(k_obs, member, params)
+
+    def step(self, key, state: WorldModelState, action, params=None):
+        params = self._params if params is None else params
+        next_obs, reward = predict_member(self.spec, params.ensemble, state.member, state.obs, action)
+        return self._finish(key, state, next_obs, reward, params)
+
+    def _finish(self, key, state, next_obs, reward, params):
+        terminated = self.termination_fn(next_obs)
+        time = state.time + 1
+        truncated = time >= self.max_steps
+        done = terminated | truncated
+        reset_obs, reset_state = self.reset_to_member(key, state.member, params)
+        new_state = jax.tree.map(
+            lambda r, s: jnp.where(done, r, s), reset_state, WorldModelState(next_obs, state.member, time)
+        )
+        info = {"final_observation": next_obs, "member": state.member,
+                "terminated": terminated, "truncated": truncated}
+        return new_state.obs, new_state, reward, terminated, truncated, info
+
+
+class EnsembleEnvState(NamedTuple):
+    env: WorldModelState  # batched [N]
+    sampler: Any
+    params: WorldModelEnvParams  # carried, not closed over: weights stay program arguments
+
+
+class EnsembleBatchEnv:
+    """``num_envs`` world-model envs whose members a level sampler chooses (a ``BatchEnv``)."""
+
+    def __init__(self, env: WorldModelEnv, sampler: Sampler, num_envs: int):
+        self.env = env
+        self.sampler = sampler
+        self.num_envs = num_envs
+        self.obs_dim = env.spec.obs_dim
+        self.num_actions = env.spec.num_actions
+        self.num_levels = env.num_members
+
+    def _sample_for(self, sampler_state, keys, needs_new, current):
+        """Ask the sampler for a level for each env that starts an episode, one after another."""
+
+        def pick(s, inp):
+            key, needed, level = inp
+            return jax.lax.cond(needed, lambda: self.sampler.sample(s, key)[::-1], lambda: (s, level))
+
+        sampler_state, levels = jax.lax.scan(pick, sampler_state, (keys, needs_new, current))
+        return levels.astype(jnp.int32), sampler_state
+
+    def reset(self, key):
+        k_init, k_levels, k_obs = jax.random.split(key, 3)
+        params = self.env.default_params
+        sampler_state = self.sampler.init(k_init, self.num_levels)
+        levels, sampler_state = self._sample_for(
+            sampler_state, jax.random.split(k_levels, self.num_envs),
+            jnp.ones(self.num_envs, bool), jnp.zeros(self.num_envs, jnp.int32),
+        )
+        obs, env_state = jax.vmap(self.env.reset_to_member, (0, 0, None))(
+            jax.random.split(k_obs, self.num_envs), levels, params
+        )
+        return obs, EnsembleEnvState(env_state, sampler_state, params)
+
+    def step(self, key, state: EnsembleEnvState, action):
+        k_level, k_step, k_sample = jax.random.split(key, 3)
+        n = self.num_envs
+        member = jax.vmap(self.sampler.step_level, (None, 0, 0))(
+            state.sampler, jax.random.split(k_level, n), state.env.member
+        ).astype(jnp.int32)
+        env_state = state.env._replace(member=member)
+        obs, env_state, reward, terminated, truncated, _ = jax.vmap(self.env.step, (0, 0, 0, None))(
+            jax.random.split(k_step, n), env_state, action, state.params
+        )
+        done = terminated | truncated
+        new_member, sampler_state = self._sample_for(state.sampler, jax.random.split(k_sample, n), done, member)
+        env_state = env_state._replace(member=new_member)
+        return obs, EnsembleEnvState(env_state, sampler_state, state.params), reward, done, member
+
+    def level_scores(self, rollout: RolloutSummary) -> LevelScores:
+        """Per-level mean of the sampler's per-step score over only the steps spent in each level."""
+        per_step = self.sampler.score(rollout) if self.sampler.score is not None else jnp.zeros_like(rollout.reward)
+        levels = rollout.level.ravel()
+        total = jax.ops.segment_sum(per_step.ravel(), levels, self.num_levels)
+        count = jax.ops.segment_sum(jnp.ones_like(levels), levels, self.num_levels)
+        return LevelScores(total / jnp.maximum(count, 1), count)
+
+    def on_rollout(self, state: EnsembleEnvState, rollout: RolloutSummary):
+        scores = self.level_scores(rollout)
+        sampler_state = self.sampler.update(state.sampler, scores) if self.sampler.uses_scores else state.sampler
+        metrics = {
+            "sampler/visit_fraction": scores.count / jnp.maximum(scores.count.sum(), 1),
+            "sampler/weights": self.sampler.weights(sampler_state),
+        }
+        return state._replace(sampler=sampler_state), metrics

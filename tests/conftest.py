@@ -1,0 +1,90 @@
+"""Shared fixtures. JAX compiles are the slow part of this suite (~5–10 s per program on
+2 cores), so compiled programs are shared: session-scoped fixtures build the expensive
+objects once, and a persistent compilation cache lets identical programs in later tests
+(e.g. a second pipeline run) load instead of compile."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+_CACHE = Path(os.environ.get("POWERKIT_TEST_JAX_CACHE", Path(tempfile.gettempdir()) / "powerkit-test-jax-cache"))
+
+
+def pytest_configure(config):
+    try:
+        import jax
+    except ImportError:  # the manifest/CLI tests run without JAX too
+        return
+    jax.config.update("jax_compilation_cache_dir", str(_CACHE))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@pytest.fixture(scope="session")
+def cartpole_env():
+    from powerkit.config import GymnaxEnvParams
+    from powerkit.envs.gymnax_env import make_env
+
+    return make_env(GymnaxEnvParams())
+
+
+@pytest.fixture(scope="session")
+def random_cartpole_data(cartpole_env):
+    """20k CartPole transitions from a uniformly random policy (no PPO: fast, broad states)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from powerkit.data.curation import collect
+    from powerkit.data.transitions import Transitions
+
+    env = cartpole_env
+
+    class RandomNet:  # the collect() policy interface with uniform logits
+        def apply(self, params, hidden, inputs):
+            obs, _ = inputs
+            return hidden, jnp.zeros(obs.shape[:-1] + (env.num_actions,)), jnp.zeros(obs.shape[:-1])
+
+        def initial_hidden(self, n):
+            return jnp.zeros((n, 0))
+
+    rows = jax.device_get(jax.jit(lambda k: collect(env, RandomNet(), None, k, 64, 320))(jax.random.PRNGKey(0)))
+    flat = {k: np.swapaxes(v, 0, 1).reshape(-1, *v.shape[2:]) for k, v in rows.items()}
+    return Transitions(
+        obs=flat["obs"], action=flat["action"].astype(np.int32), reward=flat["reward"],
+        next_obs=flat["next_obs"], terminated=flat["terminated"], start_obs=flat["obs"][flat["is_start"]],
+        env_id="CartPole-v1", source="random policy",
+    )
+
+
+class StubContext:
+    """The parts of a pipeline StageContext that stage factories use, without a run dir."""
+
+    def __init__(self, env, key):
+        self.env = env
+        self.key = key
+        self.logged = []
+
+    def progress_callback(self, stage, total):
+        def report(i, metrics, step=None):
+            self.logged.append((stage, i, metrics))
+
+        return report
+
+
+@pytest.fixture(scope="session")
+def trained_ensemble(cartpole_env, random_cartpole_data):
+    """A 3-member ensemble trained on random-policy CartPole data (shared by several tests)."""
+    import jax
+
+    from powerkit.config import MLPWorldModelParams
+    from powerkit.manifest import EnsembleSpec
+    from powerkit.worldmodels.train import train_mlp_ensemble
+
+    params = MLPWorldModelParams(hidden_sizes=[128, 128], epochs=6, batch_size=128)
+    ctx = StubContext(cartpole_env, jax.random.PRNGKey(1))
+    return train_mlp_ensemble(params, EnsembleSpec(members=3), ctx, random_cartpole_data)

@@ -1,0 +1,101 @@
+"""The whole POWER pipeline on experiments/tiny/cartpole.yaml: outputs, learning, determinism,
+and resuming after a crash."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from powerkit.errors import PowerkitError
+from powerkit.manifest import load_manifest
+from powerkit.pipeline import run_pipeline
+from powerkit.registry import load_registry
+
+TINY = Path(__file__).parents[1] / "experiments" / "tiny" / "cartpole.yaml"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    return run_pipeline(load_manifest(TINY), out=out, show_progress=False)
+
+
+def results(run_dir: Path) -> dict:
+    return json.loads((run_dir / "results.json").read_text())
+
+
+def test_run_directory_holds_every_output(tiny_run):
+    names = {p.name for p in tiny_run.iterdir()}
+    assert {"manifest.yaml", "metrics.jsonl", "results.json", "dataset.npz", "ensemble.msgpack",
+            "agent.msgpack", "tensorboard"} <= names
+    assert any(p.name.startswith("events.out.tfevents") for p in (tiny_run / "tensorboard").iterdir())
+    stages = {json.loads(line)["stage"] for line in (tiny_run / "metrics.jsonl").read_text().splitlines()}
+    assert {"dataset", "world_model", "agent", "evaluate"} <= stages
+    # The resolved manifest is saved and is itself a valid manifest.
+    assert load_manifest(tiny_run / "manifest.yaml").manifest.name == "tiny-cartpole"
+
+
+def test_results_json_has_the_documented_shape(tiny_run):
+    r = results(tiny_run)
+    assert r["dataset"]["transitions"] == 20000
+    assert len(r["dataset"]["behavior_returns"]) == 5
+    # Behaviour spans random play to a trained policy (the paper's Figure 2).
+    assert r["dataset"]["behavior_returns"][0] < 50 < max(r["dataset"]["behavior_returns"])
+    wm = r["world_models"]
+    assert wm["members"] == 4 and len(wm["train_loss"]) == 4 and len(wm["val_loss"]) == 4
+    assert wm["val_loss_median"] == pytest.approx(float(np.median(wm["val_loss"])))
+    assert r["agent"]["env_steps"] > 0 and r["agent"]["in_model_return_mean"] > 0
+    assert r["eval"]["env"] == "CartPole-v1" and r["eval"]["episodes"] == 20
+    assert set(r["timings_s"]) == {"dataset", "world_models", "agent", "evaluate"}
+
+
+def test_agent_trained_only_in_world_models_beats_random_in_the_real_env(tiny_run):
+    ev = results(tiny_run)["eval"]
+    assert ev["random_return_mean"] < 40
+    assert ev["return_mean"] >= 100, ev
+    assert ev["return_mean"] >= 3 * ev["random_return_mean"]
+
+
+def test_a_crashed_run_resumes_and_matches_an_uninterrupted_one(tiny_run, tmp_path, monkeypatch):
+    import powerkit.agents.ppo.power as power
+
+    def crash(*args, **kwargs):
+        raise RuntimeError("simulated crash in the agent stage")
+
+    out = tmp_path / "resumed"
+    with monkeypatch.context() as m:
+        m.setattr(power, "train_power_agent", crash)
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            run_pipeline(load_manifest(TINY, registry=load_registry()), out=out, show_progress=False)
+    stages = json.loads((out / "stages.json").read_text())
+    assert set(stages) == {"dataset", "world_models"}  # finished stages are kept
+    assert (out / "dataset.npz").exists() and (out / "ensemble.msgpack").exists()
+
+    run_pipeline(load_manifest(TINY, registry=load_registry()), out=out, show_progress=False)
+    a, b = results(tiny_run), results(out)
+    for r in (a, b):
+        r.pop("timings_s")
+    # Same manifest and seed: the same numbers.
+    assert a == b
+
+
+def test_out_dir_of_another_manifest_is_refused(tiny_run):
+    other = load_manifest(TINY, overrides=["seed=1"])
+    with pytest.raises(PowerkitError, match="different manifest"):
+        run_pipeline(other, out=tiny_run, show_progress=False)
+
+
+def test_file_dataset_reloads_a_saved_dataset(tiny_run, cartpole_env):
+    import jax
+
+    from powerkit.config import FileDatasetParams
+    from powerkit.data.files import load_dataset
+    from powerkit.data.transitions import Transitions
+    from tests.conftest import StubContext
+
+    ctx = StubContext(cartpole_env, jax.random.PRNGKey(0))
+    data = load_dataset(FileDatasetParams(path=str(tiny_run / "dataset.npz")), ctx)
+    original = Transitions.load(tiny_run / "dataset.npz")
+    np.testing.assert_array_equal(data.obs, original.obs)
+    assert len(data) == 20000 and data.behavior_returns == original.behavior_returns

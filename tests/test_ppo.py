@@ -1,0 +1,41 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
+from powerkit.agents.ppo.train import plan_ppo, train_ppo
+from powerkit.config import CurationPPOParams, RecurrentPPOParams
+from powerkit.errors import PowerkitError
+import pytest
+
+
+def test_plan_rounds_up_to_whole_chunks_and_checks_minibatches():
+    plan = plan_ppo(RecurrentPPOParams(num_envs=8, num_steps=16, total_timesteps=1000, log_chunks=3))
+    assert plan.num_chunks == 3 and plan.num_updates >= 1000 // 128
+    assert plan.env_steps == plan.num_updates * 128
+    with pytest.raises(PowerkitError, match="multiple of num_minibatches"):
+        plan_ppo(RecurrentPPOParams(num_envs=6, num_minibatches=4))
+
+
+def test_feed_forward_ppo_learns_real_cartpole(cartpole_env):
+    cfg = CurationPPOParams(total_timesteps=60_000, lr=2.5e-3).model_copy(update={"log_chunks": 3})
+    res = train_ppo(cfg, GymnaxBatchEnv(cartpole_env, cfg.num_envs), jax.random.PRNGKey(0), recurrent=False)
+    returns = [h["episode_return_mean"] for h in res.history]
+    # Random play scores ~22; PPO must clearly improve within 60k steps.
+    assert returns[-1] > 100, returns
+
+
+def test_gru_hidden_state_resets_at_episode_starts():
+    from powerkit.agents.ppo.networks import RecurrentActorCritic
+
+    net = RecurrentActorCritic(num_actions=2, hidden_size=8)
+    h0 = net.initial_hidden(1)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (6, 1, 4))
+    params = net.init(jax.random.PRNGKey(1), h0, (obs, jnp.zeros((6, 1), bool)))
+    resets = jnp.zeros((6, 1), bool).at[3].set(True)
+    _, logits, _ = net.apply(params, h0, (obs, resets))
+    # After a reset the outputs equal those of a fresh sequence starting at that step.
+    _, fresh, _ = net.apply(params, h0, (obs[3:], jnp.zeros((3, 1), bool)))
+    np.testing.assert_allclose(logits[3:], fresh, rtol=1e-5, atol=1e-6)
+    _, no_reset, _ = net.apply(params, h0, (obs, jnp.zeros((6, 1), bool)))
+    assert not np.allclose(no_reset[3:], fresh)

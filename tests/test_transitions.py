@@ -1,0 +1,57 @@
+import numpy as np
+import pytest
+
+from powerkit.data.transitions import Transitions
+from powerkit.errors import PowerkitError
+
+
+def small(n=10, d=4):
+    rng = np.random.default_rng(0)
+    return Transitions(
+        obs=rng.normal(size=(n, d)).astype(np.float32), action=rng.integers(0, 2, n).astype(np.int32),
+        reward=np.ones(n, np.float32), next_obs=rng.normal(size=(n, d)).astype(np.float32),
+        terminated=rng.random(n) < 0.1, start_obs=rng.normal(size=(3, d)).astype(np.float32),
+        env_id="CartPole-v1", source="test", behavior_returns=[1.0, 2.0],
+    )
+
+
+def test_round_trip_keeps_every_array_and_field(tmp_path):
+    data = small()
+    path = data.save(tmp_path / "d.npz")
+    back = Transitions.load(path)
+    for key in ("obs", "action", "reward", "next_obs", "terminated", "start_obs"):
+        np.testing.assert_array_equal(getattr(back, key), getattr(data, key))
+    assert (back.env_id, back.source, back.behavior_returns) == ("CartPole-v1", "test", [1.0, 2.0])
+    # No pickled objects: numpy reads it back with pickling disabled.
+    with np.load(path, allow_pickle=False) as f:
+        assert set(f.files) >= {"obs", "start_obs"}
+
+
+def test_missing_file_names_the_path(tmp_path):
+    with pytest.raises(PowerkitError, match="nope.npz: no such file"):
+        Transitions.load(tmp_path / "nope.npz")
+
+
+def test_corrupt_file_is_a_clear_error(tmp_path):
+    path = tmp_path / "bad.npz"
+    path.write_bytes(b"this is not a zip archive")
+    with pytest.raises(PowerkitError, match="bad.npz: not a readable .npz"):
+        Transitions.load(path)
+
+
+def test_missing_arrays_are_named(tmp_path):
+    path = tmp_path / "partial.npz"
+    np.savez(path, obs=np.zeros((3, 4)))
+    with pytest.raises(PowerkitError, match=r"missing arrays \['action'"):
+        Transitions.load(path)
+
+
+def test_mismatched_lengths_are_rejected():
+    data = small()
+    with pytest.raises(PowerkitError, match="'reward' has 9 rows"):
+        Transitions(data.obs, data.action, data.reward[:-1], data.next_obs, data.terminated, data.start_obs)
+
+
+def test_save_is_atomic_and_leaves_no_temp_files(tmp_path):
+    small().save(tmp_path / "d.npz")
+    assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]

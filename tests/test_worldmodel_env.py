@@ -1,0 +1,75 @@
+"""WorldModelEnv keeps the gymnax interface, and the batched env keeps the sampler's levels."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from powerkit.config import DRParams
+from powerkit.samplers.dr import make_dr
+from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
+
+
+@pytest.fixture(scope="module")
+def wm_env(trained_ensemble, random_cartpole_data, cartpole_env):
+    params = WorldModelEnvParams(trained_ensemble.params, jnp.asarray(random_cartpole_data.start_obs))
+    return WorldModelEnv(trained_ensemble.spec, params, cartpole_env.termination_fn, cartpole_env.max_steps,
+                         cartpole_env.observation_space(), cartpole_env.action_space())
+
+
+def test_reset_and_step_follow_gymnax(wm_env, random_cartpole_data):
+    obs, state = jax.jit(wm_env.reset)(jax.random.PRNGKey(0), wm_env.default_params)
+    assert obs.shape == (4,)
+    # Resets come from the dataset's episode starts.
+    assert np.isclose(random_cartpole_data.start_obs, np.asarray(obs)).all(-1).any()
+    out = jax.jit(wm_env.step)(jax.random.PRNGKey(1), state, 1, wm_env.default_params)
+    assert len(out) == 6
+    obs2, state2, reward, terminated, truncated, info = out
+    assert obs2.shape == (4,) and reward.shape == () and terminated.dtype == bool and truncated.dtype == bool
+    assert int(state2.time) == 1 and int(state2.member) == int(state.member)
+    assert wm_env.action_space().n == 2 and wm_env.observation_space().shape == (4,)
+    # The default params are used when none are passed, as in gymnax.
+    np.testing.assert_allclose(wm_env.step(jax.random.PRNGKey(1), state, 1)[0], obs2, atol=1e-6)
+
+
+def test_step_vmaps_and_pushing_one_way_terminates(wm_env):
+    keys = jax.random.split(jax.random.PRNGKey(0), 16)
+    obs, state = jax.vmap(wm_env.reset, (0, None))(keys, wm_env.default_params)
+
+    def push_right(carry, key):
+        state, seen_done = carry
+        _, state, _, terminated, _, info = jax.vmap(wm_env.step, (0, 0, None, None))(
+            jax.random.split(key, 16), state, 1, wm_env.default_params)
+        return (state, seen_done | terminated), info["final_observation"]
+
+    (_, seen_done), finals = jax.lax.scan(push_right, (state, jnp.zeros(16, bool)), jax.random.split(keys[0], 100))
+    # Always pushing right tips the pole within 100 steps in CartPole; the model agrees,
+    # and termination came from the known rule on the predicted state.
+    assert bool(seen_done.all())
+
+
+def test_time_limit_truncates_from_the_step_counter(wm_env):
+    obs, state = wm_env.reset(jax.random.PRNGKey(0))
+    state = state._replace(time=jnp.asarray(wm_env.max_steps - 1, jnp.int32))
+    _, new_state, _, terminated, truncated, _ = wm_env.step(jax.random.PRNGKey(1), state, 0)
+    assert bool(truncated) and int(new_state.time) == 0  # auto-reset
+
+
+def test_batched_env_keeps_a_level_per_episode(wm_env):
+    env = EnsembleBatchEnv(wm_env, make_dr(DRParams()), num_envs=8)
+    obs, state = env.reset(jax.random.PRNGKey(0))
+    assert obs.shape == (8, 4)
+
+    def body(state, key):
+        k_act, k_step = jax.random.split(key)
+        action = jax.random.randint(k_act, (8,), 0, 2)
+        obs, state, reward, done, level = env.step(k_step, state, action)
+        return state, (level, done)
+
+    _, (levels, dones) = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 200)))(state)
+    levels, dones = np.asarray(levels), np.asarray(dones)
+    assert levels.min() >= 0 and levels.max() < wm_env.num_members
+    # DR: a level changes only where the previous step ended an episode.
+    changed = levels[1:] != levels[:-1]
+    assert not (changed & ~dones[:-1]).any()
+    assert changed.any()  # and episodes do end and get new levels

@@ -1,0 +1,85 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from powerkit.config import MLPWorldModelParams
+from powerkit.worldmodels import train as wm_train
+from powerkit.worldmodels.mlp import MLPSpec, apply_grouped, apply_member, predict_member
+
+
+def _arrays(spec, data):
+    inputs, targets = wm_train.fit_normalizers(data)
+    return wm_train.to_arrays(spec, data, inputs, targets), targets
+
+
+def test_vmapped_training_matches_each_member_trained_alone(random_cartpole_data):
+    spec = MLPSpec(4, 2, (32, 32))
+    cfg = MLPWorldModelParams(hidden_sizes=[32, 32], epochs=2, batch_size=256)
+    small = wm_train._subset(random_cartpole_data, np.arange(4096))
+    arrays, targets = _arrays(spec, small)
+    init_keys, data_keys = wm_train.member_keys_for(jax.random.PRNGKey(3), 3)
+    together, hist = wm_train.train_members(spec, cfg, arrays, arrays, targets.std, init_keys, data_keys)
+    for i in range(3):
+        alone, hist_i = wm_train.train_members(
+            spec, cfg, arrays, arrays, targets.std, init_keys[i : i + 1], data_keys[i : i + 1]
+        )
+        for layer_t, layer_a in zip(together, alone):
+            np.testing.assert_allclose(layer_t["w"][i], layer_a["w"][0], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(hist[-1]["val_loss"][i], hist_i[-1]["val_loss"][0], rtol=1e-3)
+
+
+def test_members_differ_in_params_and_predictions(trained_ensemble, random_cartpole_data):
+    layers = trained_ensemble.params.layers
+    w = np.asarray(layers[0]["w"])
+    assert not np.allclose(w[0], w[1]) and not np.allclose(w[1], w[2])
+    obs = jnp.asarray(random_cartpole_data.obs[:256])
+    act = jnp.asarray(random_cartpole_data.action[:256])
+    preds = [np.asarray(predict_member(trained_ensemble.spec, trained_ensemble.params, m, obs, act)[0])
+             for m in range(3)]
+    assert np.abs(preds[0] - preds[1]).max() > 1e-6
+    assert np.abs(preds[1] - preds[2]).max() > 1e-6
+
+
+def test_trained_ensemble_predicts_held_out_transitions(trained_ensemble, cartpole_env):
+    """Fresh transitions the models never saw (another key): small error, same terminations."""
+    from powerkit.data.curation import collect
+
+    class RandomNet:
+        def apply(self, params, hidden, inputs):
+            obs, _ = inputs
+            return hidden, jnp.zeros(obs.shape[:-1] + (2,)), jnp.zeros(obs.shape[:-1])
+
+        def initial_hidden(self, n):
+            return jnp.zeros((n, 0))
+
+    rows = jax.device_get(collect(cartpole_env, RandomNet(), None, jax.random.PRNGKey(99), 32, 64))
+    obs, act = rows["obs"].reshape(-1, 4), rows["action"].reshape(-1)
+    true_next, terminated = rows["next_obs"].reshape(-1, 4), rows["terminated"].reshape(-1)
+    true_delta = true_next - obs
+    for m in range(trained_ensemble.members):
+        pred_next, reward = predict_member(trained_ensemble.spec, trained_ensemble.params, m, obs, act)
+        err = np.asarray(pred_next) - true_next
+        # Relative to how much the state moves in one step.
+        nmse = (err**2).mean(0) / true_delta.var(0)
+        assert nmse.max() < 0.02, nmse
+        np.testing.assert_allclose(np.asarray(reward), 1.0, atol=0.05)
+        agree = np.asarray(cartpole_env.termination_fn(pred_next)) == terminated
+        assert agree.mean() > 0.97
+
+
+def test_recorded_losses_are_per_member_and_finite(trained_ensemble):
+    assert len(trained_ensemble.history) == 6
+    assert len(trained_ensemble.train_loss) == 3 and len(trained_ensemble.val_loss) == 3
+    assert np.isfinite(trained_ensemble.val_loss).all()
+    # Training reduces the loss.
+    first, last = trained_ensemble.history[0]["val_loss"], trained_ensemble.history[-1]["val_loss"]
+    assert np.mean(last) < np.mean(first)
+
+
+def test_grouped_apply_matches_per_member_apply(trained_ensemble):
+    spec, layers = trained_ensemble.spec, trained_ensemble.params.layers
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 5, spec.in_dim))
+    grouped = apply_grouped(spec, layers, x)
+    for m in range(3):
+        one = jax.tree.map(lambda p: p[m], layers)
+        np.testing.assert_allclose(grouped[m], apply_member(spec, one, x[m]), rtol=1e-5, atol=1e-5)
