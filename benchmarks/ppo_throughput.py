@@ -3,7 +3,7 @@
 Two settings, measured in one process with the real training code
 (``powerkit.agents.ppo.train.make_ppo`` / ``make_chunk``):
 
-  (a) PureJaxRL ``ppo_rnn``: 4 envs x 128 steps, 4 epochs x 4 minibatches, GRU 128, lr 2.5e-4
+  (a) PureJaxRL ``ppo_rnn``: 4 envs x 128 steps, 4 epochs x 4 minibatches, GRU 128, lr 2.5e-4, relu
   (b) our defaults, ``powerkit.config.RecurrentPPOParams()``
 
 Both train for the same total env steps in chunks of the same env-step count, so their
@@ -41,7 +41,10 @@ except ImportError:  # plain text fallback
 
 PUREJAXRL_REFERENCE_SPS = 3100.0  # PureJaxRL's own ppo_rnn script, measured on this CPU
 
-PUREJAXRL_PPO_RNN = dict(num_envs=4, num_steps=128, update_epochs=4, num_minibatches=4, hidden_size=128, lr=2.5e-4)
+# purejaxrl/ppo_rnn.py's __main__ config; its ActorCriticRNN uses relu (ours defaults to tanh).
+# The remaining PPOParams defaults (gamma, GAE lambda, clip, coefs, grad norm, anneal) equal its config.
+PUREJAXRL_PPO_RNN = dict(num_envs=4, num_steps=128, update_epochs=4, num_minibatches=4, hidden_size=128, lr=2.5e-4,
+                         activation="relu")
 
 
 def print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
@@ -187,7 +190,7 @@ def main() -> None:
             print(f"  ({k}): the estimate is outside [0, 1] (t(E) > E*t(1) or t(E) < t(1)): timing noise or a "
                   "non-linear cost swamps the rollout's share; use longer chunks / a quiet machine")
     print_table(
-        "Mean episode return per chunk (episode_return_sum / episodes over the chunk's updates)",
+        "Episode return per chunk (return sum / episodes)",
         ["env steps", "(a) return", "(a) episodes", "(b) return", "(b) episodes"],
         [[str(ca["env_steps"]), f"{ca['episode_return_mean']:.1f}", f"{ca['episodes']:.0f}",
           f"{cb['episode_return_mean']:.1f}", f"{cb['episodes']:.0f}"] for ca, cb in zip(a["curve"], b["curve"])],

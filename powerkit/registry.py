@@ -78,9 +78,9 @@ class BrokenPlugin:
         )
 
 
-@functools.cache
 def _import_object(spec: str) -> Any:
-    # Failures are not cached by functools.cache (it only stores return values).
+    # Not cached beyond Python's module cache: the attribute is looked up at each load, so
+    # what a run uses is what the module holds now.
     module_name, _, attr = spec.partition(":")
     obj: Any = importlib.import_module(module_name)
     for part in attr.split("."):
@@ -106,7 +106,7 @@ class Component:
         return _label(self.distribution, self.version)
 
     def load(self) -> Callable[..., Any]:
-        """Import and return the factory (imports are cached by Python and here)."""
+        """Import and return the factory."""
         if callable(self.factory):
             return self.factory
         try:
