@@ -37,6 +37,21 @@ def powerkit_register(registry) -> None:
         factory="powerkit.samplers.dr:make_dr",
         description="Domain randomisation: a uniformly random member per episode.",
     )
+    for name, params, factory, description in [
+        ("wm", config.WMSamplerParams, "wm:make_wm", "One member for the whole run (single world-model baseline)."),
+        ("dr_step", config.DRStepParams, "dr:make_dr_step", "A uniformly random member at every step."),
+        ("dr_prob", config.DRProbParams, "dr:make_dr_prob", "Resample the member with probability p at every step."),
+        ("plr", config.PLRParams, "plr:make_plr", "Prioritized Level Replay over members, L1 value loss."),
+        ("plr_pvl", config.PLRPVLParams, "plr:make_plr", "Prioritized Level Replay, positive value loss (eq. 5)."),
+    ]:
+        registry.add("sampler", name, params=params, factory=f"powerkit.samplers.{factory}", description=description)
+    for name, description in [
+        ("l1_value_loss", "Mean |GAE advantage| over the steps in a level."),
+        ("positive_value_loss", "Mean max(GAE advantage, 0) over the steps in a level (eq. 5)."),
+        ("max_mc", "Best return-to-go seen in a level minus V(s_t), averaged over its steps."),
+    ]:
+        registry.add("score", name, params=config.ScoreParams,
+                     factory=f"powerkit.samplers.scores:make_{name}", description=description)
     registry.add(
         "agent", "ppo_rnn", params=config.RecurrentPPOParams,
         factory="powerkit.agents.ppo.power:train_power_agent",

@@ -16,7 +16,7 @@ import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Union, get_args, get_origin
+from typing import Any, Literal, Union, get_args, get_origin
 
 import yaml
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -51,22 +51,43 @@ class StageSpec(BaseModel):
 
 
 class EnsembleSpec(BaseModel):
-    """How many world-model members to train, and how many to hold out of agent training."""
+    """How many world-model members the agent trains in, and how many extra to hold out."""
 
     model_config = ConfigDict(extra="forbid")
 
     members: int = Field(10, ge=1, description="Ensemble size M, trained in one vmapped program.")
     holdout: int = Field(
-        0, ge=0, description="Members kept out of agent training (early-stopping signal)."
+        0, ge=0, description="K extra members, trained on the held-out split with their own seeds, "
+        "that the agent never trains in; rolled out at every interval for early stopping (paper §4.3).",
+    )
+    routing: Literal["grouped", "gather"] = Field(
+        "grouped", description="How a batch of envs in different members is stepped: grouped moves "
+        "observations to member weights (one batched matmul per layer); gather fetches each env's "
+        "weights (the slow reference).",
     )
 
-    @model_validator(mode="after")
-    def _some_members_train(self) -> EnsembleSpec:
-        if self.holdout >= self.members:
-            raise ValueError(
-                f"holdout ({self.holdout}) must be less than members ({self.members})"
-            )
-        return self
+
+class EarlyStoppingSpec(BaseModel):
+    """Checkpoint selection from the hold-out members' returns (needs ensemble.holdout > 0)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    watch: Literal["holdout_lcb", "holdout_mean"] = Field(
+        "holdout_lcb",
+        description="holdout_lcb: mean minus std of the per-member returns (a rising spread across "
+        "hold-out members signals overfitting, §4.3); holdout_mean: the mean alone.",
+    )
+    patience: int | None = Field(
+        None, ge=1, description="Stop training after this many intervals without improvement; "
+        "None trains to the end and still selects the best checkpoint.",
+    )
+    episodes: int = Field(8, ge=1, description="Episodes per hold-out member at each interval.")
+
+
+class AgentStage(StageSpec):
+    """The agent stage also sets early stopping, which the framework owns."""
+
+    early_stopping: EarlyStoppingSpec = Field(default_factory=EarlyStoppingSpec)
 
 
 class WorldModelStage(StageSpec):
@@ -88,7 +109,7 @@ class Manifest(BaseModel):
     dataset: StageSpec
     world_model: WorldModelStage
     sampler: StageSpec
-    agent: StageSpec
+    agent: AgentStage
     evaluate: StageSpec
 
 

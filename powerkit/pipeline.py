@@ -38,6 +38,9 @@ class StageContext:
     run_dir: Path
     logger: RunLogger
     progress: Progress | None = None
+    # Called by the agent after each chunk as ``agent_monitor(env_steps, params, network)``;
+    # returns True to stop training (hold-out early stopping). None when there is nothing to watch.
+    agent_monitor: Callable[[int, Any, Any], bool] | None = None
 
     def progress_callback(self, stage: str, total: int | None) -> Callable[..., None]:
         """``fn(i, metrics, step=i)``: logs ``metrics`` and advances a progress bar to ``i + 1``."""
@@ -142,29 +145,51 @@ def run_pipeline(resolved: ResolvedManifest, out: Path | None = None, show_progr
 
         agent_params = resolved.params_of("agent")
         sampler = resolved.components["sampler"].load()(resolved.params_of("sampler"))
-        wm_env = WorldModelEnv(
-            ensemble.spec, WorldModelEnvParams(ensemble.params, jax.numpy.asarray(dataset.start_obs)),
-            env.termination_fn, env.max_steps, env.observation_space(), env.action_space(),
-        )
-        batch_env = EnsembleBatchEnv(wm_env, sampler, agent_params.num_envs)
-        from powerkit.agents.ppo.checkpoint import load_agent, save_agent
+        start_obs = jax.numpy.asarray(dataset.start_obs)
+
+        def model_env(params):
+            return WorldModelEnv(ensemble.spec, WorldModelEnvParams(params, start_obs), env.termination_fn,
+                                 env.max_steps, env.observation_space(), env.action_space())
+
+        batch_env = EnsembleBatchEnv(model_env(ensemble.params), sampler, agent_params.num_envs,
+                                     routing=m.world_model.ensemble.routing)
+        holdout = HoldoutMonitor(model_env(ensemble.holdout_params), m.agent.early_stopping, run_dir, logger,
+                                 stage_key["agent"]) if ensemble.holdout_params is not None else None
+        from powerkit.agents.ppo.checkpoint import load_agent, load_agent_params, save_agent
 
         if record.done("agent"):
             agent = load_agent(run_dir, agent_params, env)
         else:
             factory = resolved.components["agent"].load()
+            ctx.agent_monitor = holdout
             agent, secs = timed("agent", lambda c: factory(agent_params, c, batch_env))
+            ctx.agent_monitor = None
             save_agent(run_dir, agent)
+            if holdout is not None:
+                holdout.save()
             record.finish("agent", secs)
 
-        # --- evaluate
+        # --- evaluate (the selected checkpoint; with hold-out members also the last one)
         factory = resolved.components["evaluate"].load()
-        evaluation, secs = timed("evaluate", lambda c: factory(resolved.params_of("evaluate"), c, agent))
+        eval_params = resolved.params_of("evaluate")
+        holdout_result = None
+        if holdout is not None:
+            holdout_result = HoldoutMonitor.load(run_dir)
+            selected = load_agent_params(
+                run_dir / "checkpoints" / f"agent-{holdout_result['selected_step']}.msgpack", agent_params, env)
+            evaluation, secs = timed("evaluate", lambda c: factory(eval_params, c, selected))
+            last_eval = factory(eval_params, dataclasses.replace(ctx, key=stage_key["evaluate"]), agent)
+            evaluation["checkpoint"] = f"selected (step {holdout_result['selected_step']})"
+            evaluation["last_checkpoint_return_mean"] = last_eval["return_mean"]
+            evaluation["last_checkpoint_step"] = agent.env_steps
+        else:
+            evaluation, secs = timed("evaluate", lambda c: factory(eval_params, c, agent))
+            evaluation["checkpoint"] = f"last (step {agent.env_steps})"
         record.finish("evaluate", secs)
-        logger.log("evaluate", agent.plan.env_steps, {
+        logger.log("evaluate", agent.env_steps, {
             "return_mean": evaluation["return_mean"], "random_return_mean": evaluation["random_return_mean"]})
 
-    results = build_results(resolved, dataset, ensemble, agent, evaluation, record)
+    results = build_results(resolved, dataset, ensemble, agent, evaluation, record, holdout_result)
     write_json(run_dir / "results.json", results)
     console.print(
         f"[bold]{m.name}[/bold]: real-env return {evaluation['return_mean']:.1f} ± {evaluation['return_std']:.1f} "
@@ -173,7 +198,43 @@ def run_pipeline(resolved: ResolvedManifest, out: Path | None = None, show_progr
     return run_dir
 
 
-def build_results(resolved, dataset, ensemble, agent, evaluation, record: StageRecord) -> dict:
+class HoldoutMonitor:
+    """The agent monitor for hold-out members: evaluates, checkpoints and selects."""
+
+    def __init__(self, env, spec, run_dir: Path, logger: RunLogger, key: jax.Array):
+        from powerkit.evaluate.holdout import EarlyStopping
+
+        self.env, self.spec, self.run_dir, self.logger = env, spec, run_dir, logger
+        self.key = jax.random.fold_in(key, 7)
+        self.stopping = EarlyStopping(spec)
+        self._evaluate = None
+
+    def __call__(self, step: int, params, network) -> bool:
+        from powerkit.evaluate.holdout import make_holdout_evaluator
+
+        if self._evaluate is None:
+            self._evaluate = make_holdout_evaluator(self.env, network, self.spec.episodes)
+        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, step)))
+        save_checkpoint(self.run_dir / "checkpoints" / f"agent-{step}.msgpack", params)
+        stop = self.stopping.observe(step, returns)
+        last = self.stopping.curve[-1]
+        self.logger.log("holdout", step, {"return_mean": last["mean"], "return_std": last["std"],
+                                          "member_returns": last["member_returns"]})
+        return stop
+
+    def save(self) -> None:
+        write_json(self.run_dir / "holdout.json", {
+            "members": self.env.num_members, "watch": self.spec.watch, "patience": self.spec.patience,
+            "selected_step": self.stopping.best_step, "reason": self.stopping.reason,
+            "curve": self.stopping.curve,
+        })
+
+    @staticmethod
+    def load(run_dir: Path) -> dict:
+        return json.loads((run_dir / "holdout.json").read_text())
+
+
+def build_results(resolved, dataset, ensemble, agent, evaluation, record: StageRecord, holdout=None) -> dict:
     train_loss, val_loss = np.asarray(ensemble.train_loss), np.asarray(ensemble.val_loss)
     last = agent.history[-1] if agent.history else {}
     return {
@@ -192,9 +253,13 @@ def build_results(resolved, dataset, ensemble, agent, evaluation, record: StageR
             "train_loss_mean": float(train_loss.mean()),
             "val_loss_mean": float(val_loss.mean()),
             "val_loss_median": float(np.median(val_loss)),
+            **({"holdout_members": ensemble.holdout_members,
+                "holdout_train_loss": ensemble.holdout_history[-1]["train_loss"],
+                "holdout_val_loss": ensemble.holdout_history[-1]["val_loss"]} if ensemble.holdout_members else {}),
         },
+        **({"holdout": holdout} if holdout is not None else {}),
         "agent": {
-            "env_steps": agent.plan.env_steps,
+            "env_steps": agent.env_steps,
             "in_model_return_mean": last.get("episode_return_mean"),
             "sampler": resolved.manifest.sampler.plugin,
             "level_visit_fraction": last.get("sampler/visit_fraction"),

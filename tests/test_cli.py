@@ -10,6 +10,7 @@ import types
 import pytest
 
 from powerkit.cli import main
+from powerkit.registry import get_registry
 from powerkit.errors import PowerkitError
 
 VALID = """\
@@ -33,7 +34,7 @@ def good(tmp_path):
 @pytest.fixture
 def bad(tmp_path):
     path = tmp_path / "bad.yaml"
-    path.write_text(VALID.replace("plugin: dr", "plugin: plr").replace("epochs: 1", "epocs: 1"))
+    path.write_text(VALID.replace("plugin: dr", "plugin: plr_v9").replace("epochs: 1", "epocs: 1"))
     return str(path)
 
 
@@ -50,7 +51,7 @@ def test_validate_reports_every_problem_and_exits_2(good, bad, capsys):
     assert err.splitlines() == [
         f"{bad}: 2 problem(s)",
         "world_model.params.epocs: unknown field (did you mean 'epochs'?)",
-        "sampler.plugin: unknown sampler 'plr' (available: dr)",
+        f"sampler.plugin: unknown sampler 'plr_v9' (available: {', '.join(get_registry().names('sampler'))})",
     ]
 
 

@@ -134,8 +134,9 @@ def test_missing_plugin_key(write, registry):
 
 
 def test_unknown_plugin_lists_the_available_ones(write, registry):
-    path = write(**r("plugin: dr", "plugin: plr"))
-    assert problems_of(path, registry) == ["sampler.plugin: unknown sampler 'plr' (available: dr)"]
+    path = write(**r("plugin: dr", "plugin: plr_v9"))
+    available = ", ".join(registry.names("sampler"))
+    assert problems_of(path, registry) == [f"sampler.plugin: unknown sampler 'plr_v9' (available: {available})"]
 
 
 def test_unknown_top_level_key(write, registry):
@@ -149,9 +150,9 @@ def test_ensemble_fields_are_checked(write, registry):
         "world_model.ensemble.members: Input should be greater than or equal to 1 (got 0)",
         "world_model.ensemble.holdot: unknown field (did you mean 'holdout'?)",
     ]
-    path = write(**r("{members: 3}", "{members: 3, holdout: 3}"))
+    path = write(**r("{members: 3}", "{members: 3, holdout: -1}"))
     assert problems_of(path, registry) == [
-        "world_model.ensemble: holdout (3) must be less than members (3)"
+        "world_model.ensemble.holdout: Input should be greater than or equal to 0 (got -1)"
     ]
 
 
@@ -163,7 +164,7 @@ def test_bad_name_is_reported(write, registry):
 def test_several_problems_are_reported_at_once_in_manifest_order(write, registry):
     path = write(**{
         "seed: 3\n": "seed: many\n",
-        "plugin: dr": "plugin: plr",
+        "plugin: dr": "plugin: plr_v9",
         "{total_timesteps: 1000}": "{total_timesteps: 1000, lrr: 0.1}",
         "{episodes: 5}": "{episodes: 0}",
     })

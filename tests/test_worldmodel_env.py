@@ -73,3 +73,48 @@ def test_batched_env_keeps_a_level_per_episode(wm_env):
     changed = levels[1:] != levels[:-1]
     assert not (changed & ~dones[:-1]).any()
     assert changed.any()  # and episodes do end and get new levels
+
+
+@pytest.mark.parametrize("case", ["mixed", "single", "overflow"])
+def test_routed_step_matches_gathering_each_envs_weights(trained_ensemble, case):
+    from powerkit.worldmodels.routing import group_capacity, predict_gathered, predict_routed
+
+    spec, params = trained_ensemble.spec, trained_ensemble.params
+    n = 24
+    key = jax.random.PRNGKey(0)
+    obs = jax.random.normal(key, (n, 4)) * 0.1
+    action = jax.random.randint(jax.random.PRNGKey(1), (n,), 0, 2)
+    member = {
+        "mixed": jax.random.randint(jax.random.PRNGKey(2), (n,), 0, 3),
+        "single": jnp.full((n,), 2),
+        "overflow": jnp.array([0] * 20 + [1, 2, 1, 2]),  # 20 envs in member 0 > capacity
+    }[case]
+    capacity = group_capacity(n, 3)
+    assert case != "overflow" or capacity < 20
+    routed = jax.jit(lambda m: predict_routed(spec, params, m, obs, action, capacity))(member)
+    gathered = predict_gathered(spec, params, member, obs, action)
+    for r, g in zip(routed, gathered):
+        np.testing.assert_allclose(r, g, rtol=1e-5, atol=1e-6)
+
+
+def test_group_capacity_bounds_overflow():
+    from math import comb
+
+    from powerkit.worldmodels.routing import group_capacity
+
+    for n, m in [(32, 10), (64, 10), (256, 10), (8, 4)]:
+        c = group_capacity(n, m)
+        tail = sum(comb(n, k) * (1 / m) ** k * (1 - 1 / m) ** (n - k) for k in range(c + 1, n + 1))
+        assert m * tail < 1e-3 and c >= -(-n // m)
+    assert group_capacity(10, 1) == 10
+
+
+def test_stratified_dr_step_balances_members_each_step():
+    from powerkit.config import DRStepParams
+    from powerkit.samplers.dr import make_dr_step
+    from powerkit.worldmodels.env import step_levels
+
+    sampler = make_dr_step(DRStepParams(stratified=True))
+    state = sampler.init(jax.random.PRNGKey(0), 4)
+    levels = step_levels(sampler, state, jax.random.PRNGKey(1), jnp.zeros(10, jnp.int32))
+    assert np.bincount(np.asarray(levels), minlength=4).max() <= 3  # ceil(10 / 4)

@@ -9,6 +9,8 @@ loop, so a sampler must use ``jax.numpy`` and ``jax.random`` only.
 - ``step_level(state, key, level) -> level``        every step, before the env steps
 - ``update(state, scores) -> state``                after every rollout
 - ``weights(state) -> [num_levels]``                the current sampling distribution, for logs
+- ``score``: ``(rollout, num_levels) -> [T, N]`` or None: the per-step score ``update`` needs
+- ``step_levels(state, key, levels [N]) -> levels [N]`` or None: a batched ``step_level``
 """
 
 from __future__ import annotations
@@ -38,9 +40,12 @@ class Sampler(NamedTuple):
     step_level: Callable[[SamplerState, jax.Array, jax.Array], jax.Array]
     update: Callable[[SamplerState, LevelScores], SamplerState]
     weights: Callable[[SamplerState], jax.Array]
-    # Per-step score of a rollout (``RolloutSummary -> [T, N]``), for samplers that learn
-    # from scores; the training loop aggregates it per level and calls ``update``.
-    score: Callable[[Any], jax.Array] | None = None
+    # Per-step score of a rollout (``(RolloutSummary, num_levels) -> [T, N]``), for samplers
+    # that learn from scores; the training loop aggregates it per level and calls ``update``.
+    score: Callable[[Any, int], jax.Array] | None = None
+    # Optional batched form of step_level, ``(state, key, levels [N]) -> levels [N]``, for
+    # rules that coordinate envs (e.g. a stratified assignment); else step_level is vmapped.
+    step_levels: Callable[[SamplerState, jax.Array, jax.Array], jax.Array] | None = None
 
     @property
     def uses_scores(self) -> bool:

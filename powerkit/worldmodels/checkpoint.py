@@ -16,12 +16,16 @@ from powerkit.worldmodels.train import TrainedEnsemble
 
 def save_ensemble(run_dir: Path, ensemble: TrainedEnsemble) -> None:
     save_checkpoint(run_dir / "ensemble.msgpack", ensemble.params)
+    if ensemble.holdout_params is not None:
+        save_checkpoint(run_dir / "ensemble_holdout.msgpack", ensemble.holdout_params)
     spec = ensemble.spec
     write_json(run_dir / "world_models.json", {
         "spec": {"obs_dim": spec.obs_dim, "num_actions": spec.num_actions,
                  "hidden_sizes": list(spec.hidden_sizes), "activation": spec.activation},
         "members": ensemble.members,
         "history": ensemble.history,
+        "holdout_members": ensemble.holdout_members,
+        "holdout_history": ensemble.holdout_history,
     })
 
 
@@ -35,10 +39,18 @@ def load_ensemble(run_dir: Path, env) -> TrainedEnsemble:
     s = meta["spec"]
     spec = MLPSpec(s["obs_dim"], s["num_actions"], tuple(s["hidden_sizes"]), s["activation"])
     members = int(meta["members"])
-    target = EnsembleParams(
-        init_layers(spec, jax.random.split(jax.random.PRNGKey(0), members)),
-        Normalizer(jnp.zeros(spec.obs_dim), jnp.ones(spec.obs_dim)),
-        Normalizer(jnp.zeros(spec.out_dim), jnp.ones(spec.out_dim)),
-    )
-    params = load_checkpoint(run_dir / "ensemble.msgpack", target)
-    return TrainedEnsemble(spec, params, members, meta["history"])
+
+    def target(n):
+        return EnsembleParams(
+            init_layers(spec, jax.random.split(jax.random.PRNGKey(0), n)),
+            Normalizer(jnp.zeros(spec.obs_dim), jnp.ones(spec.obs_dim)),
+            Normalizer(jnp.zeros(spec.out_dim), jnp.ones(spec.out_dim)),
+        )
+
+    params = load_checkpoint(run_dir / "ensemble.msgpack", target(members))
+    ensemble = TrainedEnsemble(spec, params, members, meta["history"])
+    k = int(meta.get("holdout_members", 0))
+    if k:
+        ensemble.holdout_params = load_checkpoint(run_dir / "ensemble_holdout.msgpack", target(k))
+        ensemble.holdout_history = meta["holdout_history"]
+    return ensemble

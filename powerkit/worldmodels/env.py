@@ -20,6 +20,7 @@ from powerkit.envs.termination import TerminationFn
 from powerkit.errors import PowerkitError
 from powerkit.samplers.base import LevelScores, Sampler
 from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, num_members, predict_member
+from powerkit.worldmodels.routing import group_capacity, predict_gathered, predict_routed
 
 
 class WorldModelEnvParams(NamedTuple):
@@ -83,6 +84,18 @@ class WorldModelEnv:
         next_obs, reward = predict_member(self.spec, params.ensemble, state.member, state.obs, action)
         return self._finish(key, state, next_obs, reward, params)
 
+    def step_batch(self, keys, states: WorldModelState, actions, params=None, capacity: int | None = None):
+        """``step`` for a batch of envs, routing observations to member weights (see routing.py).
+
+        ``capacity=None`` uses the gather path (each env fetches its member's weights).
+        """
+        params = self._params if params is None else params
+        if capacity is None:
+            next_obs, reward = predict_gathered(self.spec, params.ensemble, states.member, states.obs, actions)
+        else:
+            next_obs, reward = predict_routed(self.spec, params.ensemble, states.member, states.obs, actions, capacity)
+        return jax.vmap(self._finish, (0, 0, 0, 0, None))(keys, states, next_obs, reward, params)
+
     def _finish(self, key, state, next_obs, reward, params):
         terminated = self.termination_fn(next_obs)
         time = state.time + 1
@@ -97,6 +110,14 @@ class WorldModelEnv:
         return new_state.obs, new_state, reward, terminated, truncated, info
 
 
+def step_levels(sampler: Sampler, sampler_state, key, levels):
+    """Every env's level for the coming step: the sampler's batched rule if it has one."""
+    if sampler.step_levels is not None:
+        return sampler.step_levels(sampler_state, key, levels).astype(jnp.int32)
+    keys = jax.random.split(key, levels.shape[0])
+    return jax.vmap(sampler.step_level, (None, 0, 0))(sampler_state, keys, levels).astype(jnp.int32)
+
+
 class EnsembleEnvState(NamedTuple):
     env: WorldModelState  # batched [N]
     sampler: Any
@@ -106,13 +127,16 @@ class EnsembleEnvState(NamedTuple):
 class EnsembleBatchEnv:
     """``num_envs`` world-model envs whose members a level sampler chooses (a ``BatchEnv``)."""
 
-    def __init__(self, env: WorldModelEnv, sampler: Sampler, num_envs: int):
+    def __init__(self, env: WorldModelEnv, sampler: Sampler, num_envs: int, routing: str = "grouped"):
         self.env = env
         self.sampler = sampler
         self.num_envs = num_envs
         self.obs_dim = env.spec.obs_dim
         self.num_actions = env.spec.num_actions
         self.num_levels = env.num_members
+        if routing not in ("grouped", "gather"):
+            raise PowerkitError(f"world_model.ensemble.routing: unknown routing {routing!r} (grouped, gather)")
+        self.capacity = group_capacity(num_envs, self.num_levels) if routing == "grouped" else None
 
     def _sample_for(self, sampler_state, keys, needs_new, current):
         """Ask the sampler for a level for each env that starts an episode, one after another."""
@@ -140,12 +164,10 @@ class EnsembleBatchEnv:
     def step(self, key, state: EnsembleEnvState, action):
         k_level, k_step, k_sample = jax.random.split(key, 3)
         n = self.num_envs
-        member = jax.vmap(self.sampler.step_level, (None, 0, 0))(
-            state.sampler, jax.random.split(k_level, n), state.env.member
-        ).astype(jnp.int32)
+        member = step_levels(self.sampler, state.sampler, k_level, state.env.member)
         env_state = state.env._replace(member=member)
-        obs, env_state, reward, terminated, truncated, _ = jax.vmap(self.env.step, (0, 0, 0, None))(
-            jax.random.split(k_step, n), env_state, action, state.params
+        obs, env_state, reward, terminated, truncated, _ = self.env.step_batch(
+            jax.random.split(k_step, n), env_state, action, state.params, self.capacity
         )
         done = terminated | truncated
         new_member, sampler_state = self._sample_for(state.sampler, jax.random.split(k_sample, n), done, member)
@@ -154,7 +176,7 @@ class EnsembleBatchEnv:
 
     def level_scores(self, rollout: RolloutSummary) -> LevelScores:
         """Per-level mean of the sampler's per-step score over only the steps spent in each level."""
-        per_step = self.sampler.score(rollout) if self.sampler.score is not None else jnp.zeros_like(rollout.reward)
+        per_step = self.sampler.score(rollout, self.num_levels) if self.sampler.score is not None else jnp.zeros_like(rollout.reward)
         levels = rollout.level.ravel()
         total = jax.ops.segment_sum(per_step.ravel(), levels, self.num_levels)
         count = jax.ops.segment_sum(jnp.ones_like(levels), levels, self.num_levels)

@@ -42,6 +42,13 @@ class TrainedEnsemble:
     params: EnsembleParams
     members: int
     history: list[dict] = field(default_factory=list)  # per epoch: train/val loss per member
+    # Hold-out members: trained on the validation split with their own keys, never trained in.
+    holdout_params: EnsembleParams | None = None
+    holdout_history: list[dict] = field(default_factory=list)
+
+    @property
+    def holdout_members(self) -> int:
+        return 0 if self.holdout_params is None else int(self.holdout_params.layers[0]["w"].shape[0])
 
     @property
     def train_loss(self) -> list[float]:
@@ -175,8 +182,25 @@ def train_mlp_ensemble(params: MLPWorldModelParams, ensemble, ctx, dataset: Tran
     train_data, val_data = split_dataset(dataset, params.val_fraction, k_split)
     inputs, targets = fit_normalizers(train_data)
     train, val = to_arrays(spec, train_data, inputs, targets), to_arrays(spec, val_data, inputs, targets)
-    init_keys, data_keys = member_keys_for(k_members, ensemble.members)
+    k_main, k_holdout = jax.random.split(k_members)
+    init_keys, data_keys = member_keys_for(k_main, ensemble.members)
     layers, history = train_members(
         spec, params, train, val, targets.std, init_keys, data_keys, on_epoch=ctx.progress_callback("world_model", params.epochs)
     )
-    return TrainedEnsemble(spec, EnsembleParams(layers, inputs, targets), ensemble.members, history)
+    result = TrainedEnsemble(spec, EnsembleParams(layers, inputs, targets), ensemble.members, history)
+    if ensemble.holdout:
+        # As in the paper (§4.3): hold-out members learn from the split the others never saw,
+        # so their dynamics are an independent check; their "validation" is the training split.
+        if val.size < params.batch_size:
+            raise PowerkitError(
+                f"world_model.ensemble.holdout: the held-out split has {val.size} transitions, fewer than "
+                f"batch_size {params.batch_size}; raise val_fraction or lower batch_size"
+            )
+        h_init, h_data = member_keys_for(k_holdout, ensemble.holdout)
+        h_layers, h_history = train_members(
+            spec, params, val, train, targets.std, h_init, h_data,
+            on_epoch=ctx.progress_callback("world_model_holdout", params.epochs),
+        )
+        result.holdout_params = EnsembleParams(h_layers, inputs, targets)
+        result.holdout_history = h_history
+    return result

@@ -17,11 +17,12 @@ import jax.numpy as jnp
 class RolloutSummary(NamedTuple):
     """What a level sampler may score after a rollout; every array is ``[T, N]``."""
 
-    level: jax.Array
-    value: jax.Array
+    level: jax.Array  # the level each env stepped in
+    value: jax.Array  # V(s_t)
     reward: jax.Array
-    done: jax.Array
-    advantage: jax.Array
+    done: jax.Array  # the episode ended with this step
+    advantage: jax.Array  # GAE(γ, λ)
+    returns: jax.Array  # discounted return-to-go within the episode; bootstrapped at the rollout's end
 
 
 class BatchEnv(Protocol):

@@ -12,15 +12,20 @@ from powerkit.agents.ppo.train import PPOResult, make_network, plan_ppo
 from powerkit.rundir import load_checkpoint, save_checkpoint, write_json
 
 
-def save_agent(run_dir: Path, agent: PPOResult, name: str = "agent") -> None:
-    save_checkpoint(run_dir / f"{name}.msgpack", agent.params)
-    write_json(run_dir / f"{name}.json", {"env_steps": agent.plan.env_steps, "history": agent.history})
+def save_agent(run_dir: Path, agent: PPOResult) -> None:
+    save_checkpoint(run_dir / "agent.msgpack", agent.params)
+    write_json(run_dir / "agent.json", {"env_steps": agent.env_steps, "history": agent.history})
 
 
-def load_agent(run_dir: Path, params, env, name: str = "agent", recurrent: bool = True) -> PPOResult:
+def load_agent_params(path: Path, params, env, recurrent: bool = True) -> PPOResult:
+    """An agent checkpoint alone (e.g. one selected by early stopping), without its history."""
     network = make_network(params, env.num_actions, recurrent)
     hidden = network.initial_hidden(1)
     target = network.init(jax.random.PRNGKey(0), hidden, (jnp.zeros((1, 1, env.obs_dim)), jnp.zeros((1, 1), bool)))
-    restored = load_checkpoint(run_dir / f"{name}.msgpack", target)
-    meta = json.loads((run_dir / f"{name}.json").read_text())
-    return PPOResult(restored, network, plan_ppo(params), meta["history"], None)
+    return PPOResult(load_checkpoint(path, target), network, plan_ppo(params), [], None)
+
+
+def load_agent(run_dir: Path, params, env, recurrent: bool = True) -> PPOResult:
+    agent = load_agent_params(run_dir / "agent.msgpack", params, env, recurrent)
+    agent.history = json.loads((run_dir / "agent.json").read_text())["history"]
+    return agent

@@ -135,6 +135,13 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         _, advantages = jax.lax.scan(step, (jnp.zeros_like(last_value), last_value), traj, reverse=True)
         return advantages, advantages + traj.value
 
+    def returns_to_go(traj: Transition, last_value):
+        def step(ret, t):
+            ret = t.reward + cfg.gamma * (1.0 - t.done) * ret
+            return ret, ret
+
+        return jax.lax.scan(step, last_value, traj, reverse=True)[1]
+
     def loss_fn(params, init_hidden, traj: Transition, advantages, targets):
         _, logits, value = network.apply(params, init_hidden, (traj.obs, traj.reset))
         pi = distrax.Categorical(logits=logits)
@@ -187,7 +194,8 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
             epoch, (params, state.opt_state, key), None, cfg.update_epochs
         )
         env_state, level_metrics = env.on_rollout(
-            env_state, RolloutSummary(traj.level, traj.value, traj.reward, traj.done, advantages)
+            env_state, RolloutSummary(traj.level, traj.value, traj.reward, traj.done, advantages,
+                                      returns_to_go(traj, last_value[0]))
         )
         n_finished = traj.done.sum()
         metrics = {
@@ -218,7 +226,12 @@ class PPOResult:
     network: Any
     plan: PPOPlan
     history: list[dict[str, float]]
-    final_state: PPOState
+    final_state: PPOState | None
+
+    @property
+    def env_steps(self) -> int:
+        """Steps actually trained (fewer than planned when early stopping ended the run)."""
+        return int(self.history[-1]["env_steps"]) if self.history else 0
 
 
 def summarise_chunk(metrics: dict[str, np.ndarray]) -> dict[str, float]:
@@ -239,9 +252,10 @@ def train_ppo(
     key: jax.Array,
     *,
     recurrent: bool,
-    on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], None] | None = None,
+    on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], bool | None] | None = None,
 ) -> PPOResult:
-    """Train PPO on ``env``; ``on_chunk(i, plan, summary, state)`` runs on the host between chunks."""
+    """Train PPO on ``env``; ``on_chunk(i, plan, summary, state)`` runs on the host between
+    chunks and may return True to stop training there."""
     plan = plan_ppo(cfg)
     network = make_network(cfg, env.num_actions, recurrent)
     init, update = make_ppo(cfg, env, network)
@@ -258,6 +272,6 @@ def train_ppo(
                 "try a lower agent.params.lr or max_grad_norm"
             )
         history.append(summary)
-        if on_chunk is not None:
-            on_chunk(i, plan, summary, state)
+        if on_chunk is not None and on_chunk(i, plan, summary, state):
+            break
     return PPOResult(state.params, network, plan, history, state)

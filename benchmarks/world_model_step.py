@@ -1,0 +1,125 @@
+"""Env-steps/s of rollouts in a world-model ensemble with envs spread over members, as a
+ratio to the same rollout with every env in one member ("route data to weights").
+
+A rollout is what PPO's collection does: the GRU policy acts, the ensemble steps, episodes
+auto-reset and the sampler picks members. Cases, all with M members and the default
+CartPole model: every env in one member (``wm``, the baseline); a random member per
+episode (``dr``); a random member every step (``dr_step``, independent and stratified);
+and the gather path (each env fetches its member's weights) for reference.
+
+    .venv/bin/python benchmarks/world_model_step.py [--quick] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from powerkit.agents.ppo.train import make_network
+from powerkit.config import DRParams, DRStepParams, MLPWorldModelParams, RecurrentPPOParams, WMSamplerParams
+from powerkit.envs.termination import cartpole_terminated
+from powerkit.samplers.dr import make_dr, make_dr_step
+from powerkit.samplers.wm import make_wm
+from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
+from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, Normalizer, init_layers
+
+
+def synthetic_env(members: int) -> WorldModelEnv:
+    spec = MLPSpec(4, 2, tuple(MLPWorldModelParams().hidden_sizes), MLPWorldModelParams().activation)
+    # Small predicted changes keep episodes long, as a trained CartPole model's do.
+    params = EnsembleParams(
+        init_layers(spec, jax.random.split(jax.random.PRNGKey(0), members)),
+        Normalizer(jnp.zeros(4), jnp.ones(4)), Normalizer(jnp.zeros(5), jnp.full(5, 0.002)),
+    )
+    start = jax.random.uniform(jax.random.PRNGKey(1), (256, 4), minval=-0.05, maxval=0.05)
+    return WorldModelEnv(spec, WorldModelEnvParams(params, start), cartpole_terminated, 500, None, None)
+
+
+def make_rollout(env: EnsembleBatchEnv, steps: int, with_policy: bool):
+    cfg = RecurrentPPOParams()
+    network = make_network(cfg, env.num_actions, recurrent=True)
+    n = env.num_envs
+    net_params = network.init(jax.random.PRNGKey(2), network.initial_hidden(n),
+                              (jnp.zeros((1, n, env.obs_dim)), jnp.zeros((1, n), bool)))
+
+    def rollout(key):
+        obs, state = env.reset(key)
+
+        def step(carry, key):
+            obs, state, hidden, done = carry
+            k_act, k_env = jax.random.split(key)
+            if with_policy:
+                hidden, logits, _ = network.apply(net_params, hidden, (obs[None], done[None]))
+                action = jax.random.categorical(k_act, logits[0])
+            else:
+                action = jax.random.randint(k_act, (n,), 0, env.num_actions)
+            obs, state, reward, done, level = env.step(k_env, state, action)
+            return (obs, state, hidden, done), reward.sum()
+
+        carry = (obs, state, network.initial_hidden(n), jnp.zeros(n, bool))
+        _, rewards = jax.lax.scan(step, carry, jax.random.split(key, steps))
+        return rewards.sum()
+
+    return jax.jit(rollout)
+
+
+def steps_per_second(fn, n_steps: int, repeats: int) -> float:
+    jax.block_until_ready(fn(jax.random.PRNGKey(0)))  # compile
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(jax.random.PRNGKey(r + 1)))
+        times.append(time.perf_counter() - t0)
+    return n_steps / statistics.median(times)
+
+
+CASES = [
+    ("all envs in one member (wm)", lambda: make_wm(WMSamplerParams(member=0)), "grouped"),
+    ("member per episode (dr)", lambda: make_dr(DRParams()), "grouped"),
+    ("member every step (dr_step)", lambda: make_dr_step(DRStepParams()), "grouped"),
+    ("member every step, stratified", lambda: make_dr_step(DRStepParams(stratified=True)), "grouped"),
+    ("per episode, gather weights", lambda: make_dr(DRParams()), "gather"),
+    ("every step, gather weights", lambda: make_dr_step(DRStepParams()), "gather"),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--json", metavar="PATH")
+    ap.add_argument("--members", type=int, default=10)
+    ap.add_argument("--envs", type=int, nargs="+", default=None, help="default: 32 (our PPO default) and 256")
+    args = ap.parse_args()
+    envs = args.envs or ([32] if args.quick else [32, 256])
+    steps, repeats = (64, 2) if args.quick else (500, 3)
+    wm_env = synthetic_env(args.members)
+    results = []
+    print(f"jax {jax.__version__} on {jax.default_backend()}; M={args.members}; model {wm_env.spec.sizes}; "
+          f"{steps} steps per rollout, median of {repeats}")
+    for n in envs:
+        for with_policy in (True, False):
+            base = None
+            for name, make_sampler, routing in CASES:
+                env = EnsembleBatchEnv(wm_env, make_sampler(), n, routing=routing)
+                sps = steps_per_second(make_rollout(env, steps, with_policy), steps * n, repeats)
+                base = sps if base is None else base
+                row = {"envs": n, "policy": with_policy, "case": name, "routing": routing,
+                       "capacity": env.capacity, "env_steps_per_s": sps, "ratio_to_one_member": sps / base}
+                results.append(row)
+                print(f"  N={n:4d} {'rollout (GRU policy)' if with_policy else 'env only (random actions)':27s} "
+                      f"{name:32s} {sps:10.0f} env-steps/s  x{sps / base:.2f}", flush=True)
+    summary = {"benchmark": "world_model_step", "members": args.members, "model": list(wm_env.spec.sizes),
+               "steps": steps, "results": results}
+    print(json.dumps(summary))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

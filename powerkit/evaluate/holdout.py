@@ -1,0 +1,91 @@
+"""Hold-out members as an early-stopping signal that never touches the real env (§4.3).
+
+At every evaluation interval the agent is rolled out in each hold-out member; the mean and
+the spread of the per-member returns are recorded, and ``EarlyStopping`` picks the
+checkpoint to keep: a rising spread across hold-out members is the paper's sign that the
+policy is overfitting the training members.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from powerkit.evaluate.real_env import network_policy
+from powerkit.manifest import EarlyStoppingSpec
+from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
+
+
+def model_episodes(env: WorldModelEnv, params: WorldModelEnvParams, policy, carry, key, member, episodes: int):
+    """Returns of ``episodes`` whole episodes in one ``member`` (no level changes)."""
+    k_reset, k_run = jax.random.split(key)
+    obs, state = jax.vmap(env.reset_to_member, (0, None, None))(jax.random.split(k_reset, episodes), member, params)
+
+    def step(c, key):
+        obs, state, carry, alive, ret = c
+        k_act, k_env = jax.random.split(key)
+        action, carry = policy(carry, obs, k_act)
+        obs, state, reward, terminated, truncated, _ = jax.vmap(env.step, (0, 0, 0, None))(
+            jax.random.split(k_env, episodes), state, action, params
+        )
+        ret = ret + reward * alive
+        alive = alive * (1.0 - (terminated | truncated))
+        return (obs, state, carry, alive, ret), None
+
+    init = (obs, state, carry, jnp.ones(episodes), jnp.zeros(episodes))
+    (_, _, _, _, ret), _ = jax.lax.scan(step, init, jax.random.split(k_run, env.max_steps))
+    return ret
+
+
+def make_holdout_evaluator(env: WorldModelEnv, network, episodes: int) -> Callable[[Any, jax.Array], jax.Array]:
+    """Jitted ``(agent_params, key) -> [K]`` mean return in each hold-out member."""
+    params = env.default_params
+    k = env.num_members
+
+    def evaluate(agent_params, key):
+        policy = network_policy(network, agent_params, deterministic=True)
+        carry = network.initial_hidden(episodes)
+        per_member = jax.vmap(lambda m, key: model_episodes(env, params, policy, carry, key, m, episodes))(
+            jnp.arange(k), jax.random.split(key, k)
+        )
+        return per_member.mean(-1)
+
+    return jax.jit(evaluate)
+
+
+@dataclass
+class EarlyStopping:
+    """Host-side checkpoint selection; ``observe`` returns True when training should stop."""
+
+    spec: EarlyStoppingSpec
+    curve: list[dict] = field(default_factory=list)
+    best_value: float = -np.inf
+    best_step: int | None = None
+    since_best: int = 0
+    stopped_early: bool = False
+
+    def observe(self, step: int, member_returns: np.ndarray) -> bool:
+        mean, std = float(np.mean(member_returns)), float(np.std(member_returns))
+        value = mean - std if self.spec.watch == "holdout_lcb" else mean
+        self.curve.append({"step": step, "mean": mean, "std": std, self.spec.watch: value,
+                           "member_returns": [float(r) for r in member_returns]})
+        if value > self.best_value:
+            self.best_value, self.best_step, self.since_best = value, step, 0
+        else:
+            self.since_best += 1
+        if self.spec.patience is not None and self.since_best >= self.spec.patience:
+            self.stopped_early = True
+        return self.stopped_early
+
+    @property
+    def reason(self) -> str:
+        if self.best_step is None:
+            return "no evaluation interval was reached"
+        how = f"best {self.spec.watch} = {self.best_value:.2f} at step {self.best_step}"
+        if self.stopped_early:
+            return f"{how}; stopped after {self.spec.patience} intervals without improvement"
+        return f"{how}; trained to the end"

@@ -1,0 +1,46 @@
+"""Regret approximations used to score levels: pure functions of a rollout.
+
+Each returns a per-step score ``[T, N]``; the training loop averages it per level over only
+the steps spent in that level (so a level is scored from a partial episode too, and never
+from another level's steps).
+
+- ``l1_value_loss``       |GAE advantage| (PLR, Jiang et al. 2021b)
+- ``positive_value_loss`` max(GAE advantage, 0) — the time-mean of eq. 5 of the paper
+- ``max_mc``              highest return-to-go seen in the level this rollout minus V(s_t)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from powerkit.agents.ppo.batch_env import RolloutSummary
+from powerkit.config import ScoreParams
+
+
+def l1_value_loss(rollout: RolloutSummary, num_levels: int) -> jax.Array:
+    return jnp.abs(rollout.advantage)
+
+
+def positive_value_loss(rollout: RolloutSummary, num_levels: int) -> jax.Array:
+    return jnp.maximum(rollout.advantage, 0.0)
+
+
+def max_mc(rollout: RolloutSummary, num_levels: int) -> jax.Array:
+    """Robust PLR's MaxMC, from this rollout: per level, the best discounted return-to-go
+    observed there, minus the value estimate at each step spent there."""
+    levels = rollout.level.ravel()
+    best = jax.ops.segment_max(rollout.returns.ravel(), levels, num_levels)
+    return best[rollout.level] - rollout.value
+
+
+def make_l1_value_loss(params: ScoreParams):
+    return l1_value_loss
+
+
+def make_positive_value_loss(params: ScoreParams):
+    return positive_value_loss
+
+
+def make_max_mc(params: ScoreParams):
+    return max_mc

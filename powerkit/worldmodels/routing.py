@@ -1,0 +1,68 @@
+"""Stepping many envs that sit in different members: route data to weights.
+
+Gathering each env's member weights turns a step into N matrix-vector products over
+copied weights. Instead the observations move: envs are grouped by member into a
+``[M, C, ...]`` buffer (position = rank among the envs of the same member), all members
+run as one batched matmul per layer, and results are scattered back — the pattern of
+mixture-of-experts layers. Three exact paths, chosen per step inside ``jit``:
+
+- every env in one member (the single-model baseline): that member's weights on all rows;
+- at most ``C`` envs per member: the grouped path;
+- more (rare; ``C`` is sized so i.i.d. assignment overflows on < 0.1% of steps, and a
+  stratified assignment never does): the gather path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from powerkit.worldmodels.mlp import (
+    EnsembleParams, MLPSpec, apply_grouped, apply_member, decode, features, predict_member,
+)
+
+OVERFLOW_PROBABILITY = 1e-3
+
+
+def group_capacity(num_envs: int, num_members: int, overflow_probability: float = OVERFLOW_PROBABILITY) -> int:
+    """Smallest C with P(some member gets > C of N uniformly assigned envs) below the target."""
+    if num_members == 1:
+        return num_envs
+    p = 1.0 / num_members
+    tail = 1.0  # P(X > c) for X ~ Binomial(N, 1/M)
+    for c in range(num_envs + 1):
+        tail -= math.comb(num_envs, c) * p**c * (1 - p) ** (num_envs - c)
+        if num_members * max(tail, 0.0) < overflow_probability:
+            return max(c, math.ceil(num_envs / num_members))
+    return num_envs
+
+
+def predict_gathered(spec: MLPSpec, params: EnsembleParams, member, obs, action):
+    """Reference path: each env gathers its member's weights."""
+    return jax.vmap(predict_member, (None, None, 0, 0, 0))(spec, params, member, obs, action)
+
+
+def predict_routed(spec: MLPSpec, params: EnsembleParams, member, obs, action, capacity: int):
+    """Next observations and rewards of ``N`` envs in members ``member [N]`` (exact)."""
+    num_members = params.layers[0]["w"].shape[0]
+    x = features(spec, params.inputs, obs, action)  # [N, in]
+    one_hot = jax.nn.one_hot(member, num_members, dtype=jnp.int32)  # [N, M]
+    counts = one_hot.sum(0)
+    pos = (jnp.cumsum(one_hot, 0) - 1)[jnp.arange(member.shape[0]), member]  # rank within member
+
+    def single():
+        layers = jax.tree.map(lambda p: p[member[0]], params.layers)
+        return apply_member(spec, layers, x)
+
+    def grouped():
+        buf = jnp.zeros((num_members, capacity, x.shape[-1]), x.dtype).at[member, pos].set(x)
+        return apply_grouped(spec, params.layers, buf)[member, pos]
+
+    def gathered():
+        return jax.vmap(lambda m, xi: apply_member(spec, jax.tree.map(lambda p: p[m], params.layers), xi))(member, x)
+
+    branch = jnp.where(counts.max() == member.shape[0], 0, jnp.where(counts.max() <= capacity, 1, 2))
+    out = jax.lax.switch(branch, [single, grouped, gathered])
+    return decode(spec, params.targets, obs, out)
