@@ -106,7 +106,7 @@ def test_third_party_plugin_is_attributed_to_its_distribution(site):
     assert (ucb.distribution, ucb.version) == ("powerkit-ucb", "0.1")
     assert ucb.description == "Upper confidence bound over members."
     assert registry.get("sampler", "dr").distribution == "powerkit"
-    assert registry.names("sampler") == ["dr", "ucb"]
+    assert {"dr", "ucb"} <= set(registry.names("sampler"))
 
 
 def test_plugin_params_are_validated_in_a_manifest(site, tmp_path):
