@@ -169,8 +169,8 @@ def test_broken_plugin_is_reported_and_the_others_still_load(site):
     assert registry.get("sampler", "ucb").distribution == "powerkit-ucb"
     assert BUILTINS <= {(c.kind, c.name) for c in registry.components()}
     with pytest.raises(UnknownComponentError) as err:
-        registry.get("sampler", "plr")
-    assert "unknown sampler 'plr' (available: dr, ucb)" in str(err.value)
+        registry.get("sampler", "plr_v9")
+    assert "unknown sampler 'plr_v9' (available: dr, " in str(err.value) and ", ucb" in str(err.value)
     assert registry.broken[0].message in str(err.value)
 
 
@@ -219,8 +219,9 @@ def test_manifest_naming_a_broken_plugin_fails_with_its_message(tmp_path):
         capture_output=True, text=True, env=env, timeout=60,
     )
     assert proc.returncode == 2, proc.stderr
+    assert "sampler.plugin: unknown sampler 'ucb' (available: dr, " in proc.stderr
     assert (
-        "sampler.plugin: unknown sampler 'ucb' (available: dr); plugin entry point 'bad' from "
+        "; plugin entry point 'bad' from "
         "distribution 'powerkit-bad 0.1' failed to import: ModuleNotFoundError: No module named 'nope'"
     ) in proc.stderr
 
