@@ -7,9 +7,14 @@ run as one batched matmul per layer, and results are scattered back — the patt
 mixture-of-experts layers. Three exact paths, chosen per step inside ``jit``:
 
 - every env in one member (the single-model baseline): that member's weights on all rows;
-- at most ``C`` envs per member: the grouped path;
-- more (rare; ``C`` is sized so i.i.d. assignment overflows on < 0.1% of steps, and a
-  stratified assignment never does): the gather path.
+- at most ``ceil(N/M)`` envs per member (a balanced, e.g. stratified, assignment): grouped
+  with no padding beyond that;
+- at most ``C`` envs per member: grouped with capacity ``C``, sized so that i.i.d. uniform
+  assignment overflows on < 0.1% of steps;
+- more: the gather path.
+
+Grouping pads to ``M * C`` rows, so i.i.d. assignment costs ``M*C/N`` times the rows of a
+single member (about 1.6x at N=256, M=10; 3.4x at N=32) — larger batches of envs amortise it.
 """
 
 from __future__ import annotations
@@ -56,13 +61,19 @@ def predict_routed(spec: MLPSpec, params: EnsembleParams, member, obs, action, c
         layers = jax.tree.map(lambda p: p[member[0]], params.layers)
         return apply_member(spec, layers, x)
 
-    def grouped():
-        buf = jnp.zeros((num_members, capacity, x.shape[-1]), x.dtype).at[member, pos].set(x)
-        return apply_grouped(spec, params.layers, buf)[member, pos]
+    def grouped_with(c):
+        def run():
+            buf = jnp.zeros((num_members, c, x.shape[-1]), x.dtype).at[member, pos].set(x)
+            return apply_grouped(spec, params.layers, buf)[member, pos]
+
+        return run
+
+    balanced = math.ceil(member.shape[0] / num_members)
 
     def gathered():
         return jax.vmap(lambda m, xi: apply_member(spec, jax.tree.map(lambda p: p[m], params.layers), xi))(member, x)
 
-    branch = jnp.where(counts.max() == member.shape[0], 0, jnp.where(counts.max() <= capacity, 1, 2))
-    out = jax.lax.switch(branch, [single, grouped, gathered])
+    most = counts.max()
+    branch = jnp.select([most == member.shape[0], most <= balanced, most <= capacity], [0, 1, 2], 3)
+    out = jax.lax.switch(branch, [single, grouped_with(balanced), grouped_with(capacity), gathered])
     return decode(spec, params.targets, obs, out)
