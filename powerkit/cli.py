@@ -37,7 +37,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             raise
         print("error: this powerkit has no pipeline (no module powerkit.pipeline)", file=sys.stderr)
         return 1
-    run_dir = run_pipeline(resolved, out=Path(args.out) if args.out else None)
+    run_dir = run_pipeline(resolved, out=Path(args.out) if args.out else None,
+                           cache=None if args.no_cache else Path(args.cache))
     print(run_dir)
     return 0
 
@@ -112,7 +113,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument(
         "overrides", nargs="*", metavar="KEY=VALUE", help="overrides, e.g. agent.params.lr=1e-3"
     )
-    run.add_argument("--out", metavar="DIR", help="run directory root (default: runs/)")
+    run.add_argument("--out", metavar="DIR", help="the run directory (default: runs/<name>/<run id>/)")
+    run.add_argument("--cache", metavar="DIR", default="runs/.cache",
+                     help="stage cache: datasets and ensembles reused across runs with identical inputs "
+                          "(default: runs/.cache)")
+    run.add_argument("--no-cache", action="store_true", help="recompute every stage")
     run.set_defaults(func=_cmd_run)
 
     validate = sub.add_parser(

@@ -33,17 +33,17 @@ class PPOParams(Params):
     total_timesteps: int = Field(500_000, ge=1, description="Env steps over the whole run.")
     num_envs: int = Field(4, ge=1, description="Parallel envs stepped in one scan step.")
     num_steps: int = Field(128, ge=1, description="Rollout length per update.")
-    update_epochs: int = Field(4, ge=1)
+    update_epochs: int = Field(4, ge=1, description="Passes over each rollout.")
     num_minibatches: int = Field(4, ge=1, description="Minibatches per epoch (split over envs).")
-    lr: float = Field(2.5e-4, gt=0)
-    anneal_lr: bool = True
-    gamma: float = Field(0.99, gt=0, le=1)
-    gae_lambda: float = Field(0.95, ge=0, le=1)
-    clip_eps: float = Field(0.2, gt=0)
-    ent_coef: float = Field(0.01, ge=0)
-    vf_coef: float = Field(0.5, ge=0)
-    max_grad_norm: float = Field(0.5, gt=0)
-    activation: Literal["tanh", "relu"] = "tanh"
+    lr: float = Field(2.5e-4, gt=0, description="Adam learning rate.")
+    anneal_lr: bool = Field(True, description="Decay the learning rate linearly to 0.")
+    gamma: float = Field(0.99, gt=0, le=1, description="Discount factor.")
+    gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE λ.")
+    clip_eps: float = Field(0.2, gt=0, description="PPO ratio (and value) clipping.")
+    ent_coef: float = Field(0.01, ge=0, description="Entropy bonus coefficient.")
+    vf_coef: float = Field(0.5, ge=0, description="Value loss coefficient.")
+    max_grad_norm: float = Field(0.5, gt=0, description="Global gradient-norm clip.")
+    activation: Literal["tanh", "relu"] = Field("tanh", description="Activation of the dense layers.")
     hidden_size: int = Field(128, ge=1, description="Width of the dense layers (and the GRU).")
     log_chunks: int = Field(
         20, ge=1, description="The jitted training program is run in this many chunks; "
@@ -58,10 +58,10 @@ class RecurrentPPOParams(PPOParams):
     GRU's backprop-through-time dominates and batches of one env waste it.
     """
 
-    num_envs: int = Field(32, ge=1)
-    num_steps: int = Field(64, ge=1)
-    lr: float = Field(1e-3, gt=0)
-    total_timesteps: int = Field(1_000_000, ge=1)
+    num_envs: int = Field(32, ge=1, description="Parallel envs stepped in one scan step.")
+    num_steps: int = Field(64, ge=1, description="Rollout length per update.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
+    total_timesteps: int = Field(1_000_000, ge=1, description="Env steps (in the world models) over the whole run.")
 
 
 class CurationPPOParams(PPOParams):
@@ -77,12 +77,12 @@ class CurationPPOParams(PPOParams):
             raise ValueError("log_chunks is set by dataset.params.checkpoints for curation; remove it")
         return self
 
-    total_timesteps: int = Field(200_000, ge=1)
-    num_envs: int = Field(16, ge=1)
-    num_steps: int = Field(128, ge=1)
-    lr: float = Field(5e-4, gt=0)
-    hidden_size: int = Field(64, ge=1)
-    log_chunks: int = Field(20, ge=1)
+    total_timesteps: int = Field(200_000, ge=1, description="Env steps of behaviour-policy training.")
+    num_envs: int = Field(16, ge=1, description="Parallel envs stepped in one scan step.")
+    num_steps: int = Field(128, ge=1, description="Rollout length per update.")
+    lr: float = Field(5e-4, gt=0, description="Adam learning rate.")
+    hidden_size: int = Field(64, ge=1, description="Width of the dense layers.")
+    log_chunks: int = Field(20, ge=1, description="Not accepted here: checkpoints sets the chunks.")
 
 
 # --- dataset ----------------------------------------------------------------------------
@@ -95,7 +95,7 @@ class CuratedDatasetParams(Params):
     checkpoints: int = Field(
         10, ge=1, description="Behaviour policies: the random init plus checkpoints along training."
     )
-    ppo: CurationPPOParams = CurationPPOParams()
+    ppo: CurationPPOParams = Field(CurationPPOParams(), description="The behaviour PPO (feed-forward).")
     save_to: str | None = Field(
         None, description="Also write the dataset to this .npz path, for reuse with `dataset: file`."
     )
@@ -111,11 +111,11 @@ class FileDatasetParams(Params):
 class MLPWorldModelParams(Params):
     """An MLP that predicts Δobs and reward from (obs, action), trained with L2 loss."""
 
-    hidden_sizes: list[int] = Field([256, 256, 256], min_length=1)
-    activation: Literal["swish", "relu", "tanh"] = "swish"
-    lr: float = Field(1e-3, gt=0)
-    batch_size: int = Field(256, ge=1)
-    epochs: int = Field(8, ge=1)
+    hidden_sizes: list[int] = Field([256, 256, 256], min_length=1, description="Widths of the hidden layers.")
+    activation: Literal["swish", "relu", "tanh"] = Field("swish", description="Hidden-layer activation.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
+    batch_size: int = Field(256, ge=1, description="Minibatch size per member.")
+    epochs: int = Field(8, ge=1, description="Passes over the training split; each member has its own order.")
     val_fraction: float = Field(0.1, gt=0, lt=1, description="Held out for validation loss.")
 
 
@@ -175,7 +175,7 @@ class PLRParams(Params):
     score: str = Field("l1_value_loss", description="A registered `score` component.")
     replay_prob: float = Field(0.5, ge=0, le=1, description="Probability of replaying a scored member.")
     staleness_coef: float = Field(0.1, ge=0, le=1, description="ρ: weight of staleness in the mix.")
-    prioritization: Literal["rank", "topk"] = "rank"
+    prioritization: Literal["rank", "topk"] = Field("rank", description="How scores become weights.")
     temperature: float = Field(0.1, gt=0, description="β: rank weights are (1/rank)^(1/β).")
     k: int = Field(1, ge=1, description="For topk: how many top-scored members share the weight.")
     minimum_fill_ratio: float = Field(

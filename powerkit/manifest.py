@@ -112,6 +112,14 @@ class Manifest(BaseModel):
     agent: AgentStage
     evaluate: StageSpec
 
+    def cross_stage_problems(self) -> list[tuple[Loc, str]]:
+        """Rules that span stages (each reported at the path a user would change)."""
+        problems = []
+        if "early_stopping" in self.agent.model_fields_set and self.world_model.ensemble.holdout == 0:
+            problems.append((("agent", "early_stopping"),
+                             "needs hold-out members: set world_model.ensemble.holdout > 0"))
+        return problems
+
 
 # Manifest stage -> registry kind. The same today; kept apart so a stage can be renamed.
 STAGE_KINDS: dict[str, str] = {
@@ -208,6 +216,8 @@ def validate_manifest(
         except ValidationError as e:
             problems += _pydantic_problems(e, (stage, "params"), component.params)
 
+    if manifest is not None:
+        problems += manifest.cross_stage_problems()
     if problems or manifest is None:
         raise ManifestError(_sorted_problems(problems))
     return ResolvedManifest(

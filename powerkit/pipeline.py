@@ -21,6 +21,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from powerkit.cache import DEFAULT_CACHE, StageCache, stage_keys
 from powerkit.errors import PowerkitError
 from powerkit.manifest import ResolvedManifest
 from powerkit.rundir import RunLogger, atomic_write_text, load_checkpoint, save_checkpoint, write_json
@@ -95,9 +96,20 @@ class StageRecord:
         return self.data[stage]["seconds"]
 
 
-def run_pipeline(resolved: ResolvedManifest, out: Path | None = None, show_progress: bool = True) -> Path:
-    """Run every stage of ``resolved`` and return the run directory."""
+def run_pipeline(
+    resolved: ResolvedManifest,
+    out: Path | None = None,
+    show_progress: bool = True,
+    cache: Path | None = DEFAULT_CACHE,
+) -> Path:
+    """Run every stage of ``resolved`` and return the run directory.
+
+    ``cache`` is the stage cache's folder (None disables it): a dataset or ensemble made
+    from identical inputs by an earlier run is reused instead of recomputed.
+    """
     run_dir = prepare_run_dir(resolved, out)
+    stage_cache = StageCache(cache)
+    keys = stage_keys(resolved.data)
     record = StageRecord(run_dir)
     logger = RunLogger(run_dir)
     m = resolved.manifest
@@ -122,10 +134,14 @@ def run_pipeline(resolved: ResolvedManifest, out: Path | None = None, show_progr
         dataset_path = run_dir / "dataset.npz"
         if record.done("dataset") and dataset_path.exists():
             dataset = Transitions.load(dataset_path)
+        elif stage_cache.restore("dataset", keys["dataset"], run_dir):
+            dataset = Transitions.load(dataset_path)
+            record.finish("dataset", 0.0, cached=keys["dataset"])
         else:
             factory = resolved.components["dataset"].load()
             dataset, secs = timed("dataset", lambda c: factory(resolved.params_of("dataset"), c))
             dataset.save(dataset_path)
+            stage_cache.store("dataset", keys["dataset"], run_dir)
             record.finish("dataset", secs)
 
         # --- world models
@@ -133,11 +149,15 @@ def run_pipeline(resolved: ResolvedManifest, out: Path | None = None, show_progr
 
         if record.done("world_models"):
             ensemble = load_ensemble(run_dir, env)
+        elif stage_cache.restore("world_models", keys["world_models"], run_dir):
+            ensemble = load_ensemble(run_dir, env)
+            record.finish("world_models", 0.0, cached=keys["world_models"])
         else:
             factory = resolved.components["world_model"].load()
             ensemble, secs = timed("world_models", lambda c: factory(
                 resolved.params_of("world_model"), m.world_model.ensemble, c, dataset))
             save_ensemble(run_dir, ensemble)
+            stage_cache.store("world_models", keys["world_models"], run_dir)
             record.finish("world_models", secs)
 
         # --- agent
@@ -266,4 +286,5 @@ def build_results(resolved, dataset, ensemble, agent, evaluation, record: StageR
         },
         "eval": evaluation,
         "timings_s": {s: record.seconds(s) for s in STAGES if record.done(s)},
+        "cached_stages": [s for s in STAGES if record.done(s) and record.data[s].get("cached")],
     }

@@ -25,6 +25,12 @@ def pytest_configure(config):
 
 
 @pytest.fixture(scope="session")
+def stage_cache(tmp_path_factory):
+    """One stage cache for the session's pipeline runs (never the repository's runs/)."""
+    return tmp_path_factory.mktemp("stage-cache")
+
+
+@pytest.fixture(scope="session")
 def cartpole_env():
     from powerkit.config import GymnaxEnvParams
     from powerkit.envs.gymnax_env import make_env

@@ -86,8 +86,8 @@ def fake_pipeline(monkeypatch, tmp_path):
     """Stands in for powerkit.pipeline (JAX work, tested elsewhere); records its calls."""
     calls = []
 
-    def run_pipeline(resolved, out=None):
-        calls.append((resolved, out))
+    def run_pipeline(resolved, out=None, cache=None):
+        calls.append((resolved, out, cache))
         if resolved.manifest.seed == 13:
             raise PowerkitError("dataset file missing.npz not found")
         return tmp_path / "runs" / resolved.manifest.name / "run-1"
@@ -99,10 +99,12 @@ def fake_pipeline(monkeypatch, tmp_path):
 
 def test_run_prints_the_run_directory(good, fake_pipeline, tmp_path, capsys):
     assert main(["run", good, "--out", str(tmp_path / "o"), "agent.params.lr=1e-3"]) == 0
-    [(resolved, out)] = fake_pipeline
+    [(resolved, out, cache)] = fake_pipeline
     assert resolved.params_of("agent").lr == pytest.approx(1e-3)
-    assert out == tmp_path / "o"
+    assert out == tmp_path / "o" and str(cache) == "runs/.cache"
     assert capsys.readouterr().out.strip() == str(tmp_path / "runs" / "tiny-cartpole" / "run-1")
+    assert main(["run", good, "--no-cache"]) == 0
+    assert fake_pipeline[-1][2] is None
 
 
 def test_run_with_an_invalid_manifest_exits_2_without_running(bad, fake_pipeline, capsys):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from omegaconf import OmegaConf
 
@@ -298,3 +300,12 @@ def test_json_schema_constrains_params_per_plugin(registry):
     file_then = next(b["then"] for b in schema["properties"]["dataset"]["allOf"]
                      if b["if"]["properties"]["plugin"]["const"] == "file")
     assert file_then["required"] == ["params"]
+
+
+def test_early_stopping_without_holdout_members_is_an_error():
+    tiny = Path(__file__).parents[1] / "experiments" / "tiny" / "cartpole.yaml"
+    with pytest.raises(ManifestError) as err:
+        load_manifest(tiny, overrides=["agent.early_stopping.patience=2"])
+    assert err.value.problems == ["agent.early_stopping: needs hold-out members: set world_model.ensemble.holdout > 0"]
+    ok = load_manifest(tiny, overrides=["agent.early_stopping.patience=2", "world_model.ensemble.holdout=2"])
+    assert ok.manifest.agent.early_stopping.patience == 2 and ok.manifest.world_model.ensemble.holdout == 2

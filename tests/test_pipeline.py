@@ -16,9 +16,9 @@ TINY = Path(__file__).parents[1] / "experiments" / "tiny" / "cartpole.yaml"
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory) -> Path:
+def tiny_run(tmp_path_factory, stage_cache) -> Path:
     out = tmp_path_factory.mktemp("runs") / "tiny"
-    return run_pipeline(load_manifest(TINY), out=out, show_progress=False)
+    return run_pipeline(load_manifest(TINY), out=out, show_progress=False, cache=stage_cache)
 
 
 def results(run_dir: Path) -> dict:
@@ -67,17 +67,31 @@ def test_a_crashed_run_resumes_and_matches_an_uninterrupted_one(tiny_run, tmp_pa
     with monkeypatch.context() as m:
         m.setattr(power, "train_power_agent", crash)
         with pytest.raises(RuntimeError, match="simulated crash"):
-            run_pipeline(load_manifest(TINY, registry=load_registry()), out=out, show_progress=False)
+            run_pipeline(load_manifest(TINY, registry=load_registry()), out=out, show_progress=False, cache=None)
     stages = json.loads((out / "stages.json").read_text())
     assert set(stages) == {"dataset", "world_models"}  # finished stages are kept
     assert (out / "dataset.npz").exists() and (out / "ensemble.msgpack").exists()
 
-    run_pipeline(load_manifest(TINY, registry=load_registry()), out=out, show_progress=False)
+    run_pipeline(load_manifest(TINY, registry=load_registry()), out=out, show_progress=False, cache=None)
     a, b = results(tiny_run), results(out)
+    assert b["cached_stages"] == []  # computed again, not copied: the numbers are reproduced
     for r in (a, b):
         r.pop("timings_s")
     # Same manifest and seed: the same numbers.
     assert a == b
+
+
+def test_another_sampler_reuses_the_cached_dataset_and_ensemble(tiny_run, stage_cache, tmp_path):
+    out = run_pipeline(load_manifest(TINY, overrides=["sampler.plugin=dr_step"]), out=tmp_path / "dr_step",
+                       show_progress=False, cache=stage_cache)
+    r, base = results(out), results(tiny_run)
+    assert r["cached_stages"] == ["dataset", "world_models"]
+    assert r["world_models"]["val_loss"] == base["world_models"]["val_loss"]
+    assert r["agent"]["sampler"] == "dr_step"
+    # Another world-model setting is a different ensemble: only the dataset is reused.
+    out2 = run_pipeline(load_manifest(TINY, overrides=["world_model.params.epochs=1", "agent.params.total_timesteps=8192"]),
+                        out=tmp_path / "epochs1", show_progress=False, cache=stage_cache)
+    assert results(out2)["cached_stages"] == ["dataset"]
 
 
 def test_out_dir_of_another_manifest_is_refused(tiny_run):

@@ -51,3 +51,54 @@ def test_dr_is_uniform_over_members():
     np.testing.assert_allclose(counts / counts.sum(), 0.25, atol=0.02)
     # DR chooses per episode: stepping never changes the level.
     assert int(sampler.step_level(state, jax.random.PRNGKey(2), jnp.asarray(3))) == 3
+
+
+CARTPOLE = __import__("pathlib").Path(__file__).parents[1] / "experiments" / "cartpole.yaml"
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_each_sampler_validates_in_the_cartpole_manifest(name):
+    from powerkit.manifest import load_manifest
+
+    resolved = load_manifest(CARTPOLE, overrides=[f"sampler.plugin={name}"])
+    assert resolved.components["sampler"].name == name
+
+
+@pytest.mark.parametrize("name, foreign", [("dr", "p=0.3"), ("dr_prob", "replay_prob=0.5"),
+                                           ("plr", "p=0.3"), ("wm", "stratified=true")])
+def test_a_param_of_another_sampler_is_an_error_naming_its_path(name, foreign):
+    from powerkit.manifest import ManifestError, load_manifest
+
+    key = foreign.split("=")[0]
+    with pytest.raises(ManifestError, match=rf"^sampler\.params\.{key}: unknown field"):
+        load_manifest(CARTPOLE, overrides=[f"sampler.plugin={name}", f"sampler.params.{foreign}"])
+
+
+def test_plr_score_must_be_a_registered_score():
+    from powerkit.manifest import ManifestError, load_manifest
+
+    with pytest.raises(ManifestError, match=r"sampler\.params\.score: unknown score 'l2' \(available: l1_value_loss, max_mc"):
+        load_manifest(CARTPOLE, overrides=["sampler.plugin=plr", "sampler.params.score=l2"])
+    ok = load_manifest(CARTPOLE, overrides=["sampler.plugin=plr", "sampler.params.score=max_mc"])
+    assert ok.params_of("sampler").score == "max_mc"
+
+
+@pytest.mark.parametrize("name", ["dr_step", "dr_prob"])
+def test_per_step_samplers_change_levels_within_episodes(name):
+    sampler = build(name)
+    state = sampler.init(jax.random.PRNGKey(0), 10)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2000)
+    levels = jax.vmap(lambda k: sampler.step_level(state, k, jnp.asarray(3)))(keys)
+    changed = float((np.asarray(levels) != 3).mean())
+    # dr_step: a fresh uniform member (changes 90% of the time with 10 members);
+    # dr_prob (p = 0.5): resampled half the time, and then changes 90% of the time.
+    expected = 0.9 if name == "dr_step" else 0.45
+    assert abs(changed - expected) < 0.04
+
+
+def test_wm_keeps_one_member_for_the_whole_run():
+    sampler = build("wm")
+    state = sampler.init(jax.random.PRNGKey(4), 10)
+    levels = {int(sampler.sample(state, k)[0]) for k in jax.random.split(jax.random.PRNGKey(5), 50)}
+    assert len(levels) == 1
+    assert float(sampler.weights(state).max()) == 1.0

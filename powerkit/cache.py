@@ -1,0 +1,77 @@
+"""Stage caching: a stage's output is keyed by the hash of the config that made it.
+
+The dataset depends on the env, the dataset section and the seed; the world models on
+that plus the world-model section. A second run (another sampler, another agent setting)
+whose inputs to a stage are identical copies the stage's files instead of recomputing
+them. Entries are written to a temporary folder and renamed, so a crash never leaves half
+of one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from powerkit import __version__
+
+DEFAULT_CACHE = Path("runs") / ".cache"
+STAGE_FILES = {
+    "dataset": ("dataset.npz",),
+    "world_models": ("ensemble.msgpack", "ensemble_holdout.msgpack", "world_models.json"),
+}
+
+
+def stage_keys(data: dict) -> dict[str, str]:
+    """Cache keys of the cacheable stages for a resolved manifest ``data``."""
+
+    def digest(obj) -> str:
+        return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+    dataset = digest({"powerkit": __version__, "seed": data.get("seed", 0), "env": data["env"],
+                      "dataset": data["dataset"]})
+    world_model = dict(data["world_model"])
+    ensemble = {k: v for k, v in dict(world_model.get("ensemble") or {}).items() if k != "routing"}
+    world_model["ensemble"] = ensemble  # routing changes how envs step, not what is trained
+    return {"dataset": dataset, "world_models": digest({"dataset": dataset, "world_model": world_model})}
+
+
+class StageCache:
+    def __init__(self, root: Path | None):
+        self.root = Path(root) if root is not None else None
+
+    def _entry(self, stage: str, key: str) -> Path:
+        return self.root / stage / key
+
+    def restore(self, stage: str, key: str, run_dir: Path) -> bool:
+        """Copy a cached stage's files into ``run_dir``; False when there is no entry."""
+        if self.root is None:
+            return False
+        entry = self._entry(stage, key)
+        if not (entry / "complete").exists():
+            return False
+        for name in STAGE_FILES[stage]:
+            if (entry / name).exists():
+                shutil.copy2(entry / name, run_dir / name)
+        return True
+
+    def store(self, stage: str, key: str, run_dir: Path) -> None:
+        if self.root is None:
+            return
+        entry = self._entry(stage, key)
+        if (entry / "complete").exists():
+            return
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix=f".{key}."))
+        try:
+            for name in STAGE_FILES[stage]:
+                if (run_dir / name).exists():
+                    shutil.copy2(run_dir / name, tmp / name)
+            (tmp / "complete").write_text(str(run_dir) + "\n")
+            os.replace(tmp, entry)
+        except OSError:
+            # Another run stored the same entry first; theirs is as good as ours.
+            shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,28 @@
+"""The user docs stay true to the code."""
+
+from pathlib import Path
+
+from powerkit.docgen import render
+from powerkit.registry import load_registry
+
+ROOT = Path(__file__).parents[1]
+
+
+def test_builtin_reference_in_manifest_docs_is_current():
+    path = ROOT / "docs" / "manifest.md"
+    text = path.read_text()
+    assert render(text, load_registry()) == text, "run: python -m powerkit.docgen docs/manifest.md"
+
+
+def test_readme_quick_start_and_ci_run_the_same_test_command():
+    readme = (ROOT / "README.md").read_text().splitlines()
+    [line] = [l for l in readme if "pytest" in l and l.startswith("python3 -m venv")]
+    test_command = line.split("&& ", 2)[-1]
+    assert test_command in (ROOT / ".ci" / "run").read_text()
+
+
+def test_every_documented_experiment_manifest_validates():
+    from powerkit.manifest import load_manifest
+
+    for path in sorted((ROOT / "experiments").rglob("*.yaml")):
+        load_manifest(path)
