@@ -77,10 +77,10 @@ class CurationPPOParams(PPOParams):
             raise ValueError("log_chunks is set by dataset.params.checkpoints for curation; remove it")
         return self
 
-    total_timesteps: int = Field(200_000, ge=1, description="Env steps of behaviour-policy training.")
+    total_timesteps: int = Field(250_000, ge=1, description="Env steps of behaviour-policy training.")
     num_envs: int = Field(16, ge=1, description="Parallel envs stepped in one scan step.")
     num_steps: int = Field(128, ge=1, description="Rollout length per update.")
-    lr: float = Field(5e-4, gt=0, description="Adam learning rate.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
     hidden_size: int = Field(64, ge=1, description="Width of the dense layers.")
     log_chunks: int = Field(20, ge=1, description="Not accepted here: checkpoints sets the chunks.")
 

@@ -26,3 +26,27 @@ def test_every_documented_experiment_manifest_validates():
 
     for path in sorted((ROOT / "experiments").rglob("*.yaml")):
         load_manifest(path)
+
+
+def test_writing_a_sampler_tutorial_code_works(tmp_path, monkeypatch):
+    """The tutorial's sampler and its tests, run exactly as printed in the docs."""
+    import re
+    import sys
+
+    doc = (ROOT / "docs" / "writing-a-sampler.md").read_text()
+    blocks = [b for lang, b in re.findall(r"```(\w*)\n(.*?)```", doc, re.S) if lang == "python"]
+    sampler_code, test_code = blocks
+    (tmp_path / "softmax_sampler").mkdir()
+    (tmp_path / "softmax_sampler" / "__init__.py").write_text(sampler_code)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    namespace: dict = {}
+    exec(compile(test_code, "writing-a-sampler.md", "exec"), namespace)
+    for name, fn in namespace.items():
+        if name.startswith("test_"):
+            fn()
+    # And it registers through the hook like any plugin.
+    from powerkit.registry import Registry
+
+    registry = Registry()
+    sys.modules["softmax_sampler"].powerkit_register(registry)
+    assert registry.names("sampler") == ["softmax"]
