@@ -17,7 +17,7 @@ def test_builtin_reference_in_manifest_docs_is_current():
 def test_readme_quick_start_and_ci_run_the_same_test_command():
     readme = (ROOT / "README.md").read_text().splitlines()
     [line] = [l for l in readme if "pytest" in l and l.startswith("python3 -m venv")]
-    test_command = line.split("&& ", 2)[-1]
+    test_command = line.split(" && ", 2)[-1]  # after the venv's creation and activation
     assert test_command in (ROOT / ".ci" / "run").read_text()
 
 

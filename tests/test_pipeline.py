@@ -113,3 +113,24 @@ def test_file_dataset_reloads_a_saved_dataset(tiny_run, cartpole_env):
     original = Transitions.load(tiny_run / "dataset.npz")
     np.testing.assert_array_equal(data.obs, original.obs)
     assert len(data) == 20000 and data.behavior_returns == original.behavior_returns
+
+
+def test_holdout_members_select_the_checkpoint_that_is_evaluated(tiny_run, stage_cache, tmp_path):
+    out = run_pipeline(
+        load_manifest(TINY, overrides=["world_model.ensemble.holdout=2", "agent.early_stopping.episodes=4"]),
+        out=tmp_path / "holdout", show_progress=False, cache=stage_cache,
+    )
+    r = results(out)
+    assert r["cached_stages"] == ["dataset"]  # hold-out members make it another ensemble
+    h = r["holdout"]
+    assert h["members"] == 2 and len(r["world_models"]["holdout_val_loss"]) == 2
+    steps = [point["step"] for point in h["curve"]]
+    assert h["selected_step"] in steps and len(steps) == 4  # one point per interval (log_chunks)
+    best = max(h["curve"], key=lambda p: p["holdout_lcb"])
+    assert best["step"] == h["selected_step"]
+    assert all(len(p["member_returns"]) == 2 for p in h["curve"])
+    assert (out / "checkpoints" / f"agent-{h['selected_step']}.msgpack").exists()
+    assert r["eval"]["checkpoint"] == f"selected (step {h['selected_step']})"
+    assert "last_checkpoint_return_mean" in r["eval"]
+    # The main members are unchanged by adding hold-out ones.
+    assert r["world_models"]["members"] == 4
