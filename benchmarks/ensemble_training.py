@@ -24,11 +24,7 @@ from powerkit.config import MLPWorldModelParams
 from powerkit.worldmodels.mlp import MLPSpec, init_member
 from powerkit.worldmodels.train import ArrayData, make_epoch, member_keys_for
 
-try:
-    from rich.console import Console
-    from rich.table import Table
-except ImportError:  # plain text fallback
-    Console = Table = None
+from common import print_table
 
 
 def median_time(fn: Callable[[], object], repeats: int) -> tuple[float, list[float]]:
@@ -55,22 +51,6 @@ def epoch_flops(spec: MLPSpec, rows_used: int, members: int) -> float:
     """2*in*out per layer and row forward, x3 for forward+backward, x rows used, x members."""
     per_row = sum(2 * i * o for i, o in zip(spec.sizes[:-1], spec.sizes[1:]))
     return 3.0 * per_row * rows_used * members
-
-
-def print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
-    if Table is not None:
-        table = Table(title=title)
-        for c in columns:
-            table.add_column(c, justify="right")
-        for r in rows:
-            table.add_row(*r)
-        Console(width=max(120, Console().width)).print(table)
-        return
-    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(columns)]
-    print(title)
-    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
-    for r in rows:
-        print("  ".join(x.rjust(w) for x, w in zip(r, widths)))
 
 
 def main() -> None:

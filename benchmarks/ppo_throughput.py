@@ -33,11 +33,7 @@ from powerkit.agents.ppo.train import make_chunk, make_network, make_ppo, summar
 from powerkit.config import GymnaxEnvParams, PPOParams, RecurrentPPOParams
 from powerkit.envs.gymnax_env import make_env
 
-try:
-    from rich.console import Console
-    from rich.table import Table
-except ImportError:  # plain text fallback
-    Console = Table = None
+from common import print_table
 
 PUREJAXRL_REFERENCE_SPS = 3100.0  # PureJaxRL's own ppo_rnn script, measured on this CPU
 
@@ -45,22 +41,6 @@ PUREJAXRL_REFERENCE_SPS = 3100.0  # PureJaxRL's own ppo_rnn script, measured on 
 # The remaining PPOParams defaults (gamma, GAE lambda, clip, coefs, grad norm, anneal) equal its config.
 PUREJAXRL_PPO_RNN = dict(num_envs=4, num_steps=128, update_epochs=4, num_minibatches=4, hidden_size=128, lr=2.5e-4,
                          activation="relu")
-
-
-def print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
-    if Table is not None:
-        table = Table(title=title)
-        for c in columns:
-            table.add_column(c, justify="right")
-        for r in rows:
-            table.add_row(*r)
-        Console(width=max(150, Console().width)).print(table)
-        return
-    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(columns)]
-    print(title)
-    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
-    for r in rows:
-        print("  ".join(x.rjust(w) for x, w in zip(r, widths)))
 
 
 def finite_or_none(x):

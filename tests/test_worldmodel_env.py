@@ -75,7 +75,7 @@ def test_batched_env_keeps_a_level_per_episode(wm_env):
     assert changed.any()  # and episodes do end and get new levels
 
 
-@pytest.mark.parametrize("case", ["mixed", "single", "overflow"])
+@pytest.mark.parametrize("case", ["mixed", "balanced", "skewed", "single", "overflow"])
 def test_routed_step_matches_gathering_each_envs_weights(trained_ensemble, case):
     from powerkit.worldmodels.routing import group_capacity, predict_gathered, predict_routed
 
@@ -86,6 +86,8 @@ def test_routed_step_matches_gathering_each_envs_weights(trained_ensemble, case)
     action = jax.random.randint(jax.random.PRNGKey(1), (n,), 0, 2)
     member = {
         "mixed": jax.random.randint(jax.random.PRNGKey(2), (n,), 0, 3),
+        "balanced": jnp.arange(n) % 3,  # the no-padding rung
+        "skewed": jnp.array([0] * 12 + [1] * 6 + [2] * 6),  # a higher rung of the ladder
         "single": jnp.full((n,), 2),
         "overflow": jnp.array([0] * 20 + [1, 2, 1, 2]),  # 20 envs in member 0 > capacity
     }[case]

@@ -7,14 +7,14 @@ run as one batched matmul per layer, and results are scattered back — the patt
 mixture-of-experts layers. Three exact paths, chosen per step inside ``jit``:
 
 - every env in one member (the single-model baseline): that member's weights on all rows;
-- at most ``ceil(N/M)`` envs per member (a balanced, e.g. stratified, assignment): grouped
-  with no padding beyond that;
-- at most ``C`` envs per member: grouped with capacity ``C``, sized so that i.i.d. uniform
-  assignment overflows on < 0.1% of steps;
+- at most ``c`` envs in any member, for the smallest ``c`` of a short ladder of
+  capacities from ``ceil(N/M)`` (a balanced, e.g. stratified, assignment: no padding) up
+  to ``C``, sized so that i.i.d. uniform assignment overflows on < 0.1% of steps: grouped
+  with capacity ``c``;
 - more: the gather path.
 
-Grouping pads to ``M * C`` rows, so i.i.d. assignment costs ``M*C/N`` times the rows of a
-single member (about 1.6x at N=256, M=10; 3.4x at N=32) — larger batches of envs amortise it.
+Grouping pads to ``M * c`` rows, so i.i.d. assignment costs ``M*c/N`` times the rows of a
+single member — larger batches of envs amortise it.
 """
 
 from __future__ import annotations
@@ -44,6 +44,13 @@ def group_capacity(num_envs: int, num_members: int, overflow_probability: float 
     return num_envs
 
 
+def capacity_ladder(num_envs: int, num_members: int, capacity: int) -> list[int]:
+    """Capacities tried smallest first: balanced, then 1.25x, 1.5x, 2x of it, then ``capacity``."""
+    balanced = math.ceil(num_envs / num_members)
+    steps = {min(capacity, math.ceil(balanced * f)) for f in (1.0, 1.25, 1.5, 2.0)} | {capacity}
+    return sorted(c for c in steps if c >= balanced)
+
+
 def predict_gathered(spec: MLPSpec, params: EnsembleParams, member, obs, action):
     """Reference path: each env gathers its member's weights."""
     return jax.vmap(predict_member, (None, None, 0, 0, 0))(spec, params, member, obs, action)
@@ -68,12 +75,13 @@ def predict_routed(spec: MLPSpec, params: EnsembleParams, member, obs, action, c
 
         return run
 
-    balanced = math.ceil(member.shape[0] / num_members)
+    ladder = capacity_ladder(member.shape[0], num_members, capacity)
 
     def gathered():
         return jax.vmap(lambda m, xi: apply_member(spec, jax.tree.map(lambda p: p[m], params.layers), xi))(member, x)
 
     most = counts.max()
-    branch = jnp.select([most == member.shape[0], most <= balanced, most <= capacity], [0, 1, 2], 3)
-    out = jax.lax.switch(branch, [single, grouped_with(balanced), grouped_with(capacity), gathered])
+    conditions = [most == member.shape[0], *(most <= c for c in ladder)]
+    branch = jnp.select(conditions, list(range(len(conditions))), len(conditions))
+    out = jax.lax.switch(branch, [single, *(grouped_with(c) for c in ladder), gathered])
     return decode(spec, params.targets, obs, out)
