@@ -98,15 +98,8 @@ def member_loss(spec: MLPSpec, layers, x, y, target_std):
     return (err**2).mean(), ((err * target_std) ** 2).mean()
 
 
-def make_epoch(
-    spec: MLPSpec, tx: optax.GradientTransformation, batch_size: int, n_train: int, member_groups: int = 1
-) -> Callable:
-    """A pure epoch over all members: ``(layers, opt_state, member_keys, epoch, data, std) -> ...``.
-
-    ``member_groups > 1`` splits the member axis into that many vmapped groups in the same
-    program; XLA's CPU runtime runs independent groups concurrently (one per core), which a
-    single batched matmul over all members does not. The arithmetic is the same.
-    """
+def make_epoch(spec: MLPSpec, tx: optax.GradientTransformation, batch_size: int, n_train: int) -> Callable:
+    """A pure epoch over all members: ``(layers, opt_state, member_keys, epoch, data, std) -> ...``."""
     n_batches = n_train // batch_size
     if n_batches < 1:
         raise PowerkitError(f"world_model.params.batch_size ({batch_size}) exceeds the {n_train} training transitions")
@@ -117,19 +110,7 @@ def make_epoch(
         updates, opt_state = tx.update(grads, opt_state, layers)
         return optax.apply_updates(layers, updates), opt_state, raw
 
-    step_vmapped = jax.vmap(step_member, in_axes=(0, 0, 0, 0, None))
-
-    def step_all(layers, opt_state, x, y, std):
-        members = x.shape[0]
-        groups = min(member_groups, members)
-        if groups <= 1:
-            return step_vmapped(layers, opt_state, x, y, std)
-        bounds = [round(i * members / groups) for i in range(groups + 1)]
-        parts = [
-            step_vmapped(*jax.tree.map(lambda a: a[lo:hi], (layers, opt_state, x, y)), std)
-            for lo, hi in zip(bounds[:-1], bounds[1:])
-        ]
-        return jax.tree.map(lambda *p: jnp.concatenate(p), *parts)
+    step_all = jax.vmap(step_member, in_axes=(0, 0, 0, 0, None))
 
     def epoch(layers, opt_state, member_keys, epoch_idx, data: ArrayData, target_std):
         keys = jax.vmap(lambda k: jax.random.fold_in(k, epoch_idx))(member_keys)
