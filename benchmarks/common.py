@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from rich.console import Console
 from rich.table import Table
 
@@ -13,3 +15,12 @@ def print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
     for r in rows:
         table.add_row(*r)
     Console(width=max(150, Console().width)).print(table)
+
+
+def emit_summary(summary: dict, path: str | None) -> None:
+    """The one-line JSON summary every benchmark ends with (also written to ``path``)."""
+    line = json.dumps(summary)
+    if path:
+        with open(path, "w") as f:
+            f.write(line + "\n")
+    print(line)

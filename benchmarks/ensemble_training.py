@@ -11,7 +11,6 @@ throughput to the rate of one large float32 matmul measured in the same process.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from typing import Callable
@@ -24,7 +23,7 @@ from powerkit.config import MLPWorldModelParams
 from powerkit.worldmodels.mlp import MLPSpec, init_member
 from powerkit.worldmodels.train import ArrayData, make_epoch, member_keys_for
 
-from common import print_table
+from common import emit_summary, print_table
 
 
 def median_time(fn: Callable[[], object], repeats: int) -> tuple[float, list[float]]:
@@ -136,11 +135,7 @@ def main() -> None:
         "model": list(spec.sizes), "activation": spec.activation, "batch_size": batch_size,
         "repeats": repeats, "results": results,
     }
-    line = json.dumps(summary)
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(line + "\n")
-    print(line)
+    emit_summary(summary, args.json)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ t(E) = R + E*u, u = (t(E) - t(1)) / (E - 1).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 import time
@@ -33,7 +32,7 @@ from powerkit.agents.ppo.train import make_chunk, make_network, make_ppo, summar
 from powerkit.config import GymnaxEnvParams, PPOParams, RecurrentPPOParams
 from powerkit.envs.gymnax_env import make_env
 
-from common import print_table
+from common import emit_summary, print_table
 
 PUREJAXRL_REFERENCE_SPS = 3100.0  # PureJaxRL's own ppo_rnn script, measured on this CPU
 
@@ -189,11 +188,7 @@ def main() -> None:
         "a_over_reference": a["env_steps_per_s"] / PUREJAXRL_REFERENCE_SPS,
         "settings": out,
     }
-    line = json.dumps(finite_or_none(summary))
-    if args.json:
-        with open(args.json, "w") as f:
-            f.write(line + "\n")
-    print(line)
+    emit_summary(finite_or_none(summary), args.json)
 
 
 if __name__ == "__main__":

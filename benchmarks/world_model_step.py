@@ -13,13 +13,13 @@ and the gather path (each env fetches its member's weights) for reference.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 
+from common import emit_summary
 from powerkit.agents.ppo.train import make_network
 from powerkit.config import DRParams, DRStepParams, MLPWorldModelParams, RecurrentPPOParams, WMSamplerParams
 from powerkit.envs.termination import cartpole_terminated
@@ -115,10 +115,7 @@ def main() -> None:
                       f"{name:32s} {sps:10.0f} env-steps/s  x{sps / base:.2f}", flush=True)
     summary = {"benchmark": "world_model_step", "members": args.members, "model": list(wm_env.spec.sizes),
                "steps": steps, "results": results}
-    print(json.dumps(summary))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(summary, f, indent=2)
+    emit_summary(summary, args.json)
 
 
 if __name__ == "__main__":

@@ -22,8 +22,25 @@ def cartpole_terminated(obs: jax.Array) -> jax.Array:
     return (jnp.abs(x) > 2.4) | (jnp.abs(theta) > theta_limit)
 
 
+def acrobot_terminated(obs: jax.Array) -> jax.Array:
+    """gymnax Acrobot-v1: the tip rises above the bar, -cos θ1 - cos(θ1 + θ2) > 1.
+
+    The observation is (cos θ1, sin θ1, cos θ2, sin θ2, θ1', θ2'), so cos(θ1 + θ2) comes
+    from the angle-sum identity rather than from angles the model does not predict.
+    """
+    c1, s1, c2, s2 = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3]
+    return -c1 - (c1 * c2 - s1 * s2) > 1.0
+
+
+def mountain_car_terminated(obs: jax.Array) -> jax.Array:
+    """gymnax MountainCar-v0: the car reaches the flag (position ≥ 0.5) moving right (velocity ≥ 0)."""
+    return (obs[..., 0] >= 0.5) & (obs[..., 1] >= 0.0)
+
+
 TERMINATION_FNS: dict[str, TerminationFn] = {
     "CartPole-v1": cartpole_terminated,
+    "Acrobot-v1": acrobot_terminated,
+    "MountainCar-v0": mountain_car_terminated,
 }
 
 
