@@ -68,14 +68,18 @@ def make_rollout(env: EnsembleBatchEnv, steps: int, with_policy: bool):
     return jax.jit(rollout)
 
 
-def steps_per_second(fn, n_steps: int, repeats: int) -> float:
-    jax.block_until_ready(fn(jax.random.PRNGKey(0)))  # compile
-    times = []
+def interleaved_medians(fns: list, repeats: int) -> list[float]:
+    """Median seconds per call of each function, timed round-robin so that a machine whose
+    speed drifts (as this VM's does) slows every case alike instead of a few."""
+    for fn in fns:
+        jax.block_until_ready(fn(jax.random.PRNGKey(0)))  # compile
+    times = [[] for _ in fns]
     for r in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(jax.random.PRNGKey(r + 1)))
-        times.append(time.perf_counter() - t0)
-    return n_steps / statistics.median(times)
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(jax.random.PRNGKey(r + 1)))
+            times[i].append(time.perf_counter() - t0)
+    return [statistics.median(t) for t in times]
 
 
 CASES = [
@@ -96,18 +100,18 @@ def main() -> None:
     ap.add_argument("--envs", type=int, nargs="+", default=None, help="default: 32 (our PPO default) and 256")
     args = ap.parse_args()
     envs = args.envs or ([32] if args.quick else [32, 256])
-    steps, repeats = (64, 2) if args.quick else (500, 3)
+    steps, repeats = (64, 2) if args.quick else (500, 7)
     wm_env = synthetic_env(args.members)
     results = []
     print(f"jax {jax.__version__} on {jax.default_backend()}; M={args.members}; model {wm_env.spec.sizes}; "
-          f"{steps} steps per rollout, median of {repeats}")
+          f"{steps} steps per rollout, median of {repeats} interleaved repeats")
     for n in envs:
         for with_policy in (True, False):
-            base = None
-            for name, make_sampler, routing in CASES:
-                env = EnsembleBatchEnv(wm_env, make_sampler(), n, routing=routing)
-                sps = steps_per_second(make_rollout(env, steps, with_policy), steps * n, repeats)
-                base = sps if base is None else base
+            envs_ = [EnsembleBatchEnv(wm_env, make_sampler(), n, routing=routing) for _, make_sampler, routing in CASES]
+            seconds = interleaved_medians([make_rollout(e, steps, with_policy) for e in envs_], repeats)
+            base = steps * n / seconds[0]
+            for (name, _, routing), env, secs in zip(CASES, envs_, seconds):
+                sps = steps * n / secs
                 row = {"envs": n, "policy": with_policy, "case": name, "routing": routing,
                        "capacity": env.capacity, "env_steps_per_s": sps, "ratio_to_one_member": sps / base}
                 results.append(row)
