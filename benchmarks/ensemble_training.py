@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import optax
 
 from powerkit.config import MLPWorldModelParams
+from powerkit.envs.spaces import ActionSpec
 from powerkit.worldmodels.mlp import MLPSpec, init_member
 from powerkit.worldmodels.train import ArrayData, make_epoch, member_keys_for
 
@@ -68,7 +69,7 @@ def main() -> None:
     n_mm = args.matmul_n or (512 if args.quick else 2048)
 
     cfg = MLPWorldModelParams()
-    spec = MLPSpec(obs_dim=4, num_actions=2, hidden_sizes=tuple(cfg.hidden_sizes), activation=cfg.activation)
+    spec = MLPSpec(obs_dim=4, action=ActionSpec(discrete=True, size=2), hidden_sizes=tuple(cfg.hidden_sizes), activation=cfg.activation)
     batch_size = cfg.batch_size
     n_batches = rows // batch_size
     rows_used = n_batches * batch_size

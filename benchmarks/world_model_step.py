@@ -42,7 +42,7 @@ def synthetic_env(members: int) -> WorldModelEnv:
 
 def make_rollout(env: EnsembleBatchEnv, steps: int, with_policy: bool):
     cfg = RecurrentPPOParams()
-    network = make_network(cfg, env.num_actions, recurrent=True)
+    network = make_network(cfg, env.action_spec, recurrent=True)
     n = env.num_envs
     net_params = network.init(jax.random.PRNGKey(2), network.initial_hidden(n),
                               (jnp.zeros((1, n, env.obs_dim)), jnp.zeros((1, n), bool)))
@@ -54,10 +54,10 @@ def make_rollout(env: EnsembleBatchEnv, steps: int, with_policy: bool):
             obs, state, hidden, done = carry
             k_act, k_env = jax.random.split(key)
             if with_policy:
-                hidden, logits, _ = network.apply(net_params, hidden, (obs[None], done[None]))
-                action = jax.random.categorical(k_act, logits[0])
+                hidden, pi, _ = network.apply(net_params, hidden, (obs[None], done[None]))
+                action = pi.sample(seed=k_act)[0]
             else:
-                action = jax.random.randint(k_act, (n,), 0, env.num_actions)
+                action = env.action_spec.random(k_act, n)
             obs, state, reward, done, level = env.step(k_env, state, action)
             return (obs, state, hidden, done), reward.sum()
 

@@ -15,6 +15,8 @@ _CACHE = Path(os.environ.get("POWERKIT_TEST_JAX_CACHE", Path(tempfile.gettempdir
 
 
 def pytest_configure(config):
+    import powerkit  # noqa: F401  (sets XLA flags before JAX starts its backend)
+
     try:
         import jax
     except ImportError:  # the manifest/CLI tests run without JAX too
@@ -50,10 +52,11 @@ def random_cartpole_data(cartpole_env):
 
     env = cartpole_env
 
-    class RandomNet:  # the collect() policy interface with uniform logits
+    class RandomNet:  # the collect() policy interface with a uniform policy
         def apply(self, params, hidden, inputs):
             obs, _ = inputs
-            return hidden, jnp.zeros(obs.shape[:-1] + (env.num_actions,)), jnp.zeros(obs.shape[:-1])
+            pi = env.action_spec.distribution(jnp.zeros(obs.shape[:-1] + (env.action_spec.size,)))
+            return hidden, pi, jnp.zeros(obs.shape[:-1])
 
         def initial_hidden(self, n):
             return jnp.zeros((n, 0))

@@ -28,14 +28,17 @@ def test_feed_forward_ppo_learns_real_cartpole(cartpole_env):
 def test_gru_hidden_state_resets_at_episode_starts():
     from powerkit.agents.ppo.networks import RecurrentActorCritic
 
-    net = RecurrentActorCritic(num_actions=2, hidden_size=8)
+    from powerkit.envs.spaces import ActionSpec
+
+    net = RecurrentActorCritic(action=ActionSpec(discrete=True, size=2), hidden_size=8)
     h0 = net.initial_hidden(1)
     obs = jax.random.normal(jax.random.PRNGKey(0), (6, 1, 4))
     params = net.init(jax.random.PRNGKey(1), h0, (obs, jnp.zeros((6, 1), bool)))
     resets = jnp.zeros((6, 1), bool).at[3].set(True)
-    _, logits, _ = net.apply(params, h0, (obs, resets))
+    _, pi, _ = net.apply(params, h0, (obs, resets))
+    logits = pi.logits
     # After a reset the outputs equal those of a fresh sequence starting at that step.
-    _, fresh, _ = net.apply(params, h0, (obs[3:], jnp.zeros((3, 1), bool)))
+    fresh = net.apply(params, h0, (obs[3:], jnp.zeros((3, 1), bool)))[1].logits
     np.testing.assert_allclose(logits[3:], fresh, rtol=1e-5, atol=1e-6)
-    _, no_reset, _ = net.apply(params, h0, (obs, jnp.zeros((6, 1), bool)))
+    no_reset = net.apply(params, h0, (obs, jnp.zeros((6, 1), bool)))[1].logits
     assert not np.allclose(no_reset[3:], fresh)

@@ -30,6 +30,7 @@ def collect(real_env, network, params, key, num_envs: int, num_steps: int) -> di
         obs, state, hidden, is_start = c
         k_act, k_env = jax.random.split(key)
         action, hidden = policy(hidden, obs, k_act)
+        action = real_env.action_spec.to_env(action)
         next_obs, state, reward, terminated, truncated, info = jax.vmap(real_env.step)(
             jax.random.split(k_env, num_envs), state, action
         )
@@ -46,7 +47,7 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     env = ctx.env
     k_ppo, k_collect, k_eval, k_shuffle = jax.random.split(ctx.key, 4)
     ppo_cfg = params.ppo
-    network = make_network(ppo_cfg, env.num_actions, recurrent=False)
+    network = make_network(ppo_cfg, env.action_spec, recurrent=False)
 
     # Checkpoint 0 is the random initial policy (the PPO's own init, same key); the rest are
     # taken at the ends of equal chunks of training.
@@ -84,7 +85,7 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     start_obs = data["obs"][data["is_start"]]
     dataset = Transitions(
         obs=data["obs"][perm].astype(np.float32),
-        action=data["action"][perm].astype(np.int32),
+        action=env.action_spec.storage(data["action"][perm]),
         reward=data["reward"][perm].astype(np.float32),
         next_obs=data["next_obs"][perm].astype(np.float32),
         terminated=data["terminated"][perm].astype(bool),

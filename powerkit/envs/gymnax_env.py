@@ -10,6 +10,7 @@ import gymnax
 import jax
 
 from powerkit.config import GymnaxEnvParams
+from powerkit.envs.spaces import ActionSpec
 from powerkit.envs.termination import TerminationFn, termination_fn_for
 from powerkit.errors import PowerkitError
 
@@ -22,7 +23,7 @@ class RealEnv:
     env: Any
     env_params: Any
     obs_dim: int
-    num_actions: int
+    action_spec: ActionSpec
     max_steps: int
     termination_fn: TerminationFn | None
 
@@ -48,19 +49,13 @@ def make_env(params: GymnaxEnvParams) -> RealEnv:
             f"env.params.env_id: gymnax has no environment {params.env_id!r} "
             f"(available: {', '.join(gymnax.registered_envs)})"
         ) from exc
-    action_space = env.action_space(env_params)
-    if not hasattr(action_space, "n"):
-        raise PowerkitError(
-            f"env.params.env_id: {params.env_id} has continuous actions; this release "
-            "supports discrete-action envs only"
-        )
     obs_shape = env.observation_space(env_params).shape
     return RealEnv(
         env_id=params.env_id,
         env=env,
         env_params=env_params,
         obs_dim=int(obs_shape[0]),
-        num_actions=int(action_space.n),
+        action_spec=ActionSpec.from_gymnax(env.action_space(env_params)),
         max_steps=int(env_params.max_steps_in_episode),
         termination_fn=termination_fn_for(params.env_id),
     )

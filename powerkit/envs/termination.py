@@ -37,7 +37,13 @@ def mountain_car_terminated(obs: jax.Array) -> jax.Array:
     return (obs[..., 0] >= 0.5) & (obs[..., 1] >= 0.0)
 
 
+def never_terminates(obs: jax.Array) -> jax.Array:
+    """gymnax Pendulum-v1: episodes end only at the time limit."""
+    return jnp.zeros(obs.shape[:-1], bool)
+
+
 TERMINATION_FNS: dict[str, TerminationFn] = {
+    "Pendulum-v1": never_terminates,
     "CartPole-v1": cartpole_terminated,
     "Acrobot-v1": acrobot_terminated,
     "MountainCar-v0": mountain_car_terminated,

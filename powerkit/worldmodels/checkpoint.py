@@ -8,6 +8,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from powerkit.envs.spaces import ActionSpec
 from powerkit.errors import PowerkitError
 from powerkit.rundir import load_checkpoint, save_checkpoint, write_json
 from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, Normalizer, init_layers
@@ -20,7 +21,7 @@ def save_ensemble(run_dir: Path, ensemble: TrainedEnsemble) -> None:
         save_checkpoint(run_dir / "ensemble_holdout.msgpack", ensemble.holdout_params)
     spec = ensemble.spec
     write_json(run_dir / "world_models.json", {
-        "spec": {"obs_dim": spec.obs_dim, "num_actions": spec.num_actions,
+        "spec": {"obs_dim": spec.obs_dim, "action": spec.action.to_json(),
                  "hidden_sizes": list(spec.hidden_sizes), "activation": spec.activation},
         "members": ensemble.members,
         "history": ensemble.history,
@@ -37,7 +38,7 @@ def load_ensemble(run_dir: Path, env) -> TrainedEnsemble:
         raise PowerkitError(f"{meta_path}: cannot be read ({exc}); delete the run's world_models entry "
                             "in stages.json to retrain") from exc
     s = meta["spec"]
-    spec = MLPSpec(s["obs_dim"], s["num_actions"], tuple(s["hidden_sizes"]), s["activation"])
+    spec = MLPSpec(s["obs_dim"], ActionSpec.from_json(s["action"]), tuple(s["hidden_sizes"]), s["activation"])
     members = int(meta["members"])
 
     def target(n):

@@ -132,7 +132,7 @@ class EnsembleBatchEnv:
         self.sampler = sampler
         self.num_envs = num_envs
         self.obs_dim = env.spec.obs_dim
-        self.num_actions = env.spec.num_actions
+        self.action_spec = env.spec.action
         self.num_levels = env.num_members
         if routing not in ("grouped", "gather"):
             raise PowerkitError(f"world_model.ensemble.routing: unknown routing {routing!r} (grouped, gather)")

@@ -13,6 +13,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from powerkit.envs.spaces import ActionSpec
+
 ACTIVATIONS = {"swish": jax.nn.swish, "relu": jax.nn.relu, "tanh": jnp.tanh}
 
 
@@ -38,13 +40,13 @@ class MLPSpec:
     """Static shape of one member: hashable, so it can close over jitted functions."""
 
     obs_dim: int
-    num_actions: int
+    action: ActionSpec
     hidden_sizes: tuple[int, ...]
     activation: str = "swish"
 
     @property
     def in_dim(self) -> int:
-        return self.obs_dim + self.num_actions
+        return self.obs_dim + self.action.feature_size
 
     @property
     def out_dim(self) -> int:
@@ -71,8 +73,8 @@ def init_layers(spec: MLPSpec, keys: jax.Array) -> list[dict[str, jax.Array]]:
 
 
 def features(spec: MLPSpec, inputs: Normalizer, obs: jax.Array, action: jax.Array) -> jax.Array:
-    """Normalised observation concatenated with the one-hot action."""
-    return jnp.concatenate([inputs.normalize(obs), jax.nn.one_hot(action, spec.num_actions)], -1)
+    """Normalised observation concatenated with the action's features (one-hot, or scaled to [-1, 1])."""
+    return jnp.concatenate([inputs.normalize(obs), spec.action.features(action)], -1)
 
 
 def apply_member(spec: MLPSpec, layers, x: jax.Array) -> jax.Array:

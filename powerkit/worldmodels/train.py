@@ -177,7 +177,7 @@ def train_members(
 
 def train_mlp_ensemble(params: MLPWorldModelParams, ensemble, ctx, dataset: Transitions) -> TrainedEnsemble:
     """The `world_model: mlp` stage."""
-    spec = MLPSpec(ctx.env.obs_dim, ctx.env.num_actions, tuple(params.hidden_sizes), params.activation)
+    spec = MLPSpec(ctx.env.obs_dim, ctx.env.action_spec, tuple(params.hidden_sizes), params.activation)
     k_split, k_members = jax.random.split(ctx.key)
     train_data, val_data = split_dataset(dataset, params.val_fraction, k_split)
     inputs, targets = fit_normalizers(train_data)

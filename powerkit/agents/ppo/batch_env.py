@@ -13,6 +13,8 @@ from typing import Any, NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 
+from powerkit.envs.spaces import ActionSpec
+
 
 class RolloutSummary(NamedTuple):
     """What a level sampler may score after a rollout; every array is ``[T, N]``."""
@@ -28,7 +30,7 @@ class RolloutSummary(NamedTuple):
 class BatchEnv(Protocol):
     num_envs: int
     obs_dim: int
-    num_actions: int
+    action_spec: ActionSpec
 
     def reset(self, key: jax.Array) -> tuple[jax.Array, Any]:
         """Observations ``[N, obs_dim]`` and the batched state."""
@@ -47,7 +49,7 @@ class GymnaxBatchEnv:
         self.real_env = real_env
         self.num_envs = num_envs
         self.obs_dim = real_env.obs_dim
-        self.num_actions = real_env.num_actions
+        self.action_spec = real_env.action_spec
 
     def reset(self, key):
         keys = jax.random.split(key, self.num_envs)

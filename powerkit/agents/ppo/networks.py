@@ -1,6 +1,8 @@
 """Actor-critic networks for PPO: a GRU one (the POWER agent) and a feed-forward one
 (curation policies). Both take ``(hidden, (obs, resets))`` over a time axis and return
-``(hidden, logits, value)``, so one PPO implementation drives either."""
+``(hidden, pi, value)`` with ``pi`` a distrax distribution over actions — categorical, or a
+diagonal Gaussian with state-independent log-stds for continuous actions — so one PPO
+implementation drives either network on either kind of env."""
 
 from __future__ import annotations
 
@@ -11,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax.linen.initializers import constant, orthogonal
+
+from powerkit.envs.spaces import ActionSpec
 
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu}
 
@@ -35,8 +39,14 @@ class ScannedGRU(nn.Module):
         return carry, y
 
 
+def _policy(module: nn.Module, action: ActionSpec, x: jax.Array):
+    head = _dense(action.head_size, 0.01)(x)
+    log_std = None if action.discrete else module.param("log_std", constant(0.0), (action.size,))
+    return action.distribution(head, log_std)
+
+
 class RecurrentActorCritic(nn.Module):
-    num_actions: int
+    action: ActionSpec
     hidden_size: int = 128
     activation: str = "tanh"
 
@@ -46,16 +56,16 @@ class RecurrentActorCritic(nn.Module):
         act = ACTIVATIONS[self.activation]
         x = act(_dense(self.hidden_size)(obs))
         hidden, x = ScannedGRU(self.hidden_size)(hidden, (x, resets))
-        logits = _dense(self.num_actions, 0.01)(act(_dense(self.hidden_size)(x)))
+        pi = _policy(self, self.action, act(_dense(self.hidden_size)(x)))
         value = _dense(1, 1.0)(act(_dense(self.hidden_size)(x)))
-        return hidden, logits, jnp.squeeze(value, -1)
+        return hidden, pi, jnp.squeeze(value, -1)
 
     def initial_hidden(self, batch: int) -> jax.Array:
         return jnp.zeros((batch, self.hidden_size))
 
 
 class FeedForwardActorCritic(nn.Module):
-    num_actions: int
+    action: ActionSpec
     hidden_size: int = 64
     activation: str = "tanh"
 
@@ -65,11 +75,11 @@ class FeedForwardActorCritic(nn.Module):
         act = ACTIVATIONS[self.activation]
         pi = act(_dense(self.hidden_size)(obs))
         pi = act(_dense(self.hidden_size)(pi))
-        logits = _dense(self.num_actions, 0.01)(pi)
+        pi = _policy(self, self.action, pi)
         v = act(_dense(self.hidden_size)(obs))
         v = act(_dense(self.hidden_size)(v))
         value = _dense(1, 1.0)(v)
-        return hidden, logits, jnp.squeeze(value, -1)
+        return hidden, pi, jnp.squeeze(value, -1)
 
     def initial_hidden(self, batch: int) -> jax.Array:
         # A zero-width carry keeps one code path for both networks.
