@@ -19,6 +19,7 @@ from pathlib import Path
 from powerkit import __version__
 
 DEFAULT_CACHE = Path("runs") / ".cache"
+SUBSAMPLE_KEYS = ("ratio", "subsample_seed")  # dataset params that only pick a subsample
 STAGE_FILES = {
     "dataset": ("dataset.npz",),
     "world_models": ("ensemble.msgpack", "ensemble_holdout.msgpack", "world_models.json"),
@@ -31,12 +32,18 @@ def stage_keys(data: dict) -> dict[str, str]:
     def digest(obj) -> str:
         return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
-    dataset = digest({"powerkit": __version__, "seed": data.get("seed", 0), "env": data["env"],
-                      "dataset": data["dataset"]})
+    # The dataset entry is the full dataset; the ratio picks the world models' part of it.
+    full = dict(data["dataset"])
+    full["params"] = {k: v for k, v in dict(full.get("params") or {}).items() if k not in SUBSAMPLE_KEYS}
+    dataset = digest({"powerkit": __version__, "seed": data.get("seed", 0), "env": data["env"], "dataset": full})
+    params = dict(data["dataset"].get("params") or {})
+    ratio = params.get("ratio", 100)
+    subsample = {} if ratio >= 100 else {"ratio": ratio, "subsample_seed": params.get("subsample_seed", 0)}
     world_model = dict(data["world_model"])
     ensemble = {k: v for k, v in dict(world_model.get("ensemble") or {}).items() if k != "routing"}
     world_model["ensemble"] = ensemble  # routing changes how envs step, not what is trained
-    return {"dataset": dataset, "world_models": digest({"dataset": dataset, "world_model": world_model})}
+    return {"dataset": dataset,
+            "world_models": digest({"dataset": dataset, "subsample": subsample, "world_model": world_model})}
 
 
 class StageCache:

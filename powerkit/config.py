@@ -43,6 +43,11 @@ class PPOParams(Params):
     ent_coef: float = Field(0.01, ge=0, description="Entropy bonus coefficient.")
     vf_coef: float = Field(0.5, ge=0, description="Value loss coefficient.")
     max_grad_norm: float = Field(0.5, gt=0, description="Global gradient-norm clip.")
+    reward_scale: float = Field(
+        1.0, gt=0, description="Rewards are multiplied by this for learning (returns are logged unscaled). "
+        "Large per-step costs (Pendulum's reach -16) make value gradients swamp the policy's under "
+        "one global-norm clip; 0.1 brings them into range.",
+    )
     activation: Literal["tanh", "relu"] = Field("tanh", description="Activation of the dense layers.")
     hidden_size: int = Field(128, ge=1, description="Width of the dense layers (and the GRU).")
     log_chunks: int = Field(
@@ -88,7 +93,21 @@ class CurationPPOParams(PPOParams):
 # --- dataset ----------------------------------------------------------------------------
 
 
-class CuratedDatasetParams(Params):
+RATIOS = (1, 5, 10, 20, 50, 70, 100)
+
+
+class DatasetParams(Params):
+    """Keys every dataset plugin accepts: what part of its data the world models see."""
+
+    ratio: float = Field(
+        100, gt=0, le=100, description="Percent of the dataset the world models train on (the paper "
+        "uses 1, 5, 10, 20, 50, 70, 100), subsampled at transition level; the full dataset is made "
+        "(and cached) once for all ratios.",
+    )
+    subsample_seed: int = Field(0, description="Seed of the transition-level subsample, fixed across runs.")
+
+
+class CuratedDatasetParams(DatasetParams):
     """Paper §4.1: PPO in the real env, checkpoints from random to converged, episodes from each."""
 
     transitions: int = Field(100_000, ge=100, description="Transitions to collect in total.")
@@ -101,7 +120,7 @@ class CuratedDatasetParams(Params):
     )
 
 
-class FileDatasetParams(Params):
+class FileDatasetParams(DatasetParams):
     path: str = Field(..., description="A .npz written by powerkit (dataset: curated, save_to).")
 
 

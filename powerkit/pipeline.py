@@ -39,9 +39,11 @@ class StageContext:
     run_dir: Path
     logger: RunLogger
     progress: Progress | None = None
-    # Called by the agent after each chunk as ``agent_monitor(env_steps, params, network)``;
-    # returns True to stop training (hold-out early stopping). None when there is nothing to watch.
-    agent_monitor: Callable[[int, Any, Any], bool] | None = None
+    # Called by the agent after each chunk as ``agent_monitor(summary, params, network)``; it
+    # may add what it measured to ``summary`` (logged with the chunk) and returns True to stop
+    # training (hold-out early stopping). None when there is nothing to watch.
+    agent_monitor: Callable[[dict, Any, Any], bool] | None = None
+    seeds: int = 1  # agents the agent stage trains, vmapped (evaluate.seeds)
 
     def progress_callback(self, stage: str, total: int | None) -> Callable[..., None]:
         """``fn(i, metrics, step=i)``: logs ``metrics`` and advances a progress bar to ``i + 1``."""
@@ -131,18 +133,21 @@ def run_pipeline(
         # --- dataset
         from powerkit.data.transitions import Transitions
 
-        dataset_path = run_dir / "dataset.npz"
+        dataset_path = run_dir / "dataset.npz"  # the full dataset, as made (and cached)
         if record.done("dataset") and dataset_path.exists():
-            dataset = Transitions.load(dataset_path)
+            full_dataset = Transitions.load(dataset_path)
         elif stage_cache.restore("dataset", keys["dataset"], run_dir):
-            dataset = Transitions.load(dataset_path)
+            full_dataset = Transitions.load(dataset_path)
             record.finish("dataset", 0.0, cached=keys["dataset"])
         else:
             factory = resolved.components["dataset"].load()
-            dataset, secs = timed("dataset", lambda c: factory(resolved.params_of("dataset"), c))
-            dataset.save(dataset_path)
+            full_dataset, secs = timed("dataset", lambda c: factory(resolved.params_of("dataset"), c))
+            full_dataset.save(dataset_path)
             stage_cache.store("dataset", keys["dataset"], run_dir)
             record.finish("dataset", secs)
+        dataset_params = resolved.params_of("dataset")
+        ratio = float(getattr(dataset_params, "ratio", 100))
+        dataset = full_dataset.subsample(ratio, int(getattr(dataset_params, "subsample_seed", 0)))
 
         # --- world models
         from powerkit.worldmodels.checkpoint import load_ensemble, save_ensemble
@@ -177,13 +182,21 @@ def run_pipeline(
                                  stage_key["agent"]) if ensemble.holdout_params is not None else None
         from powerkit.agents.ppo.checkpoint import load_agent, load_agent_params, save_agent
 
+        eval_params = resolved.params_of("evaluate")
+        seeds = m.evaluate.seeds
+        curve = (RealEnvCurve(env, m.evaluate.curve_episodes, seeds, stage_key["agent"])
+                 if m.evaluate.curve_episodes else None)
+        monitors = [mon for mon in (curve, holdout) if mon is not None]
         if record.done("agent"):
-            agent = load_agent(run_dir, agent_params, env)
+            agent = load_agent(run_dir, agent_params, env, seeds=seeds)
         else:
             factory = resolved.components["agent"].load()
-            ctx.agent_monitor = holdout
+            # Every monitor sees every chunk (no short-circuit), then any may stop training.
+            ctx.agent_monitor = (lambda summary, params, network: any(
+                [mon(summary, params, network) for mon in monitors])) if monitors else None
+            ctx.seeds = seeds
             agent, secs = timed("agent", lambda c: factory(agent_params, c, batch_env))
-            ctx.agent_monitor = None
+            ctx.agent_monitor, ctx.seeds = None, 1
             save_agent(run_dir, agent)
             if holdout is not None:
                 holdout.save()
@@ -191,7 +204,6 @@ def run_pipeline(
 
         # --- evaluate (the selected checkpoint; with hold-out members also the last one)
         factory = resolved.components["evaluate"].load()
-        eval_params = resolved.params_of("evaluate")
         holdout_result = None
         if holdout is not None:
             holdout_result = HoldoutMonitor.load(run_dir)
@@ -209,13 +221,41 @@ def run_pipeline(
         logger.log("evaluate", agent.env_steps, {
             "return_mean": evaluation["return_mean"], "random_return_mean": evaluation["random_return_mean"]})
 
-    results = build_results(resolved, dataset, ensemble, agent, evaluation, record, holdout_result)
+    results = build_results(resolved, dataset, ensemble, agent, evaluation, record, holdout_result,
+                            full_transitions=len(full_dataset), ratio=ratio)
     write_json(run_dir / "results.json", results)
+    seeds_text = f" × {evaluation['seeds']} seeds" if evaluation.get("seeds", 1) > 1 else ""
     console.print(
         f"[bold]{m.name}[/bold]: real-env return {evaluation['return_mean']:.1f} ± {evaluation['return_std']:.1f} "
-        f"over {evaluation['episodes']} episodes (random policy {evaluation['random_return_mean']:.1f})"
+        f"over {evaluation['episodes']} episodes{seeds_text} (random policy {evaluation['random_return_mean']:.1f})"
     )
     return run_dir
+
+
+class RealEnvCurve:
+    """An agent monitor that plays ``episodes`` real-env episodes per seed after each chunk.
+
+    For learning curves and the exploitation gap only: nothing is selected or stopped on
+    it, so the agent stays trained on the world models alone. It acts with the same
+    stochastic policy the agent trains with, so its return and the in-model return of the
+    chunk's training episodes differ by the env alone.
+    """
+
+    def __init__(self, env, episodes: int, seeds: int, key: jax.Array):
+        self.env, self.episodes, self.seeds = env, episodes, seeds
+        self.key = jax.random.fold_in(key, 11)
+        self._evaluate = None
+
+    def __call__(self, summary: dict, params, network) -> bool:
+        from powerkit.evaluate.real_env import make_real_env_evaluator
+
+        if self._evaluate is None:
+            self._evaluate = make_real_env_evaluator(self.env, network, self.episodes, False, self.seeds)
+        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, summary["env_steps"]))[0])
+        summary["real_return_mean"] = float(returns.mean())
+        if self.seeds > 1:
+            summary["real_return_mean_per_seed"] = returns.mean(1).tolist()
+        return False
 
 
 class HoldoutMonitor:
@@ -229,9 +269,10 @@ class HoldoutMonitor:
         self.stopping = EarlyStopping(spec)
         self._evaluate = None
 
-    def __call__(self, step: int, params, network) -> bool:
+    def __call__(self, summary: dict, params, network) -> bool:
         from powerkit.evaluate.holdout import make_holdout_evaluator
 
+        step = summary["env_steps"]
         if self._evaluate is None:
             self._evaluate = make_holdout_evaluator(self.env, network, self.spec.episodes)
         returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, step)))
@@ -240,6 +281,7 @@ class HoldoutMonitor:
         last = self.stopping.curve[-1]
         self.logger.log("holdout", step, {"return_mean": last["mean"], "return_std": last["std"],
                                           "member_returns": last["member_returns"]})
+        summary["holdout_return_mean"] = last["mean"]
         return stop
 
     def save(self) -> None:
@@ -254,13 +296,25 @@ class HoldoutMonitor:
         return json.loads((run_dir / "holdout.json").read_text())
 
 
-def build_results(resolved, dataset, ensemble, agent, evaluation, record: StageRecord, holdout=None) -> dict:
+def learning_curve(history: list[dict]) -> dict[str, list]:
+    """Per-chunk env steps, in-model return (training episodes) and real-env return."""
+    keys = {"env_steps": "env_steps", "in_model_return": "episode_return_mean", "real_return": "real_return_mean",
+            "holdout_return": "holdout_return_mean", "in_model_return_per_seed": "episode_return_mean_per_seed",
+            "real_return_per_seed": "real_return_mean_per_seed"}
+    return {out: [h.get(k) for h in history] for out, k in keys.items() if any(k in h for h in history)}
+
+
+def build_results(resolved, dataset, ensemble, agent, evaluation, record: StageRecord, holdout=None,
+                  full_transitions: int | None = None, ratio: float = 100) -> dict:
     train_loss, val_loss = np.asarray(ensemble.train_loss), np.asarray(ensemble.val_loss)
     last = agent.history[-1] if agent.history else {}
     return {
         "name": resolved.manifest.name,
         "seed": resolved.manifest.seed,
+        "env": evaluation.get("env"),
         "dataset": {
+            "ratio": ratio,
+            "full_transitions": len(dataset) if full_transitions is None else full_transitions,
             "transitions": len(dataset),
             "start_states": int(len(dataset.start_obs)),
             "source": dataset.source,
@@ -282,7 +336,9 @@ def build_results(resolved, dataset, ensemble, agent, evaluation, record: StageR
             "env_steps": agent.env_steps,
             "in_model_return_mean": last.get("episode_return_mean"),
             "sampler": resolved.manifest.sampler.plugin,
+            "seeds": agent.seeds,
             "level_visit_fraction": last.get("sampler/visit_fraction"),
+            "curve": learning_curve(agent.history),
         },
         "eval": evaluation,
         "timings_s": {s: record.seconds(s) for s in STAGES if record.done(s)},

@@ -55,3 +55,26 @@ def test_mismatched_lengths_are_rejected():
 def test_save_is_atomic_and_leaves_no_temp_files(tmp_path):
     small().save(tmp_path / "d.npz")
     assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]
+
+
+def test_subsample_is_a_fixed_transition_level_part_that_keeps_start_states():
+    data = small(n=200)
+    part = data.subsample(5, seed=0)
+    assert len(part) == 10
+    again = data.subsample(5, seed=0)
+    np.testing.assert_array_equal(part.obs, again.obs)  # the same seed, the same part
+    assert not np.array_equal(part.obs, data.subsample(5, seed=1).obs)
+    # Rows stay whole: each kept (obs, action, reward, next_obs) is one of the dataset's rows.
+    rows = {tuple(o) + (a,) + tuple(n) for o, a, n in zip(data.obs, data.action, data.next_obs)}
+    assert all(tuple(o) + (a,) + tuple(n) in rows for o, a, n in zip(part.obs, part.action, part.next_obs))
+    np.testing.assert_array_equal(part.start_obs, data.start_obs)
+    assert "5% of 200 transitions" in part.source
+    assert data.subsample(100, seed=0) is data
+
+
+def test_continuous_actions_round_trip_as_float_rows(tmp_path):
+    data = small()
+    cont = Transitions(**{**data.__dict__, "action": np.linspace(-2, 2, 10, dtype=np.float32)[:, None]})
+    back = Transitions.load(cont.save(tmp_path / "c.npz"))
+    assert back.action.dtype == np.float32 and back.action.shape == (10, 1)
+    np.testing.assert_array_equal(back.action, cont.action)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,12 +20,19 @@ FORMAT_VERSION = 1
 ARRAY_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "start_obs")
 
 
+def _action_array(action: np.ndarray) -> np.ndarray:
+    """Discrete actions as int32 [N]; continuous ones (float, [N, d]) as float32."""
+    if np.issubdtype(action.dtype, np.floating):
+        return action.astype(np.float32).reshape(len(action), -1)
+    return action.astype(np.int32)
+
+
 @dataclass(frozen=True)
 class Transitions:
     """``(s, a, r, s', terminated)`` rows, shuffled at transition level, and start states."""
 
     obs: np.ndarray  # [N, obs_dim] float32
-    action: np.ndarray  # [N] int32 (discrete)
+    action: np.ndarray  # [N] int32 (discrete) or [N, action_dim] float32 (continuous)
     reward: np.ndarray  # [N] float32
     next_obs: np.ndarray  # [N, obs_dim] float32
     terminated: np.ndarray  # [N] bool — true termination, not a time limit
@@ -44,6 +52,22 @@ class Transitions:
         if self.start_obs.ndim != 2 or self.start_obs.shape[1] != self.obs.shape[1] or len(self.start_obs) == 0:
             raise PowerkitError(f"dataset: 'start_obs' must be a non-empty [S, {self.obs.shape[1]}] array, "
                                 f"got {self.start_obs.shape}")
+
+    def subsample(self, percent: float, seed: int) -> "Transitions":
+        """``percent`` % of the rows, chosen at transition level by a fixed seed.
+
+        Start states are kept whole: they are where episodes begin, not data the world
+        models learn from, and the smallest ratios would otherwise leave none.
+        """
+        if percent >= 100:
+            return self
+        n = max(1, int(round(len(self) * percent / 100)))
+        idx = np.sort(np.random.default_rng(seed).permutation(len(self))[:n])
+        return dataclasses.replace(
+            self, obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
+            next_obs=self.next_obs[idx], terminated=self.terminated[idx],
+            source=f"{self.source} ({percent:g}% of {len(self)} transitions, seed {seed})",
+        )
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -95,7 +119,7 @@ class Transitions:
         try:
             return cls(
                 obs=contents["obs"].astype(np.float32),
-                action=contents["action"].astype(np.int32),
+                action=_action_array(contents["action"]),
                 reward=contents["reward"].astype(np.float32),
                 next_obs=contents["next_obs"].astype(np.float32),
                 terminated=contents["terminated"].astype(bool),

@@ -7,13 +7,16 @@ from powerkit.config import RecurrentPPOParams
 
 
 def train_power_agent(params: RecurrentPPOParams, ctx, env) -> PPOResult:
-    """Train on ``env`` (an ``EnsembleBatchEnv`` with ``params.num_envs`` envs)."""
+    """Train ``ctx.seeds`` agents (vmapped) on ``env``, an ``EnsembleBatchEnv`` with
+    ``params.num_envs`` envs per agent."""
     progress = ctx.progress_callback("agent", plan_ppo(params).num_chunks)
-    network = make_network(params, env.num_actions, recurrent=True)
+    network = make_network(params, env.action_spec, recurrent=True)
 
     def on_chunk(i, plan, summary, state) -> bool:
+        # The framework's monitor (real-env curve, hold-out early stopping) sees the params
+        # first: what it measures is logged with this chunk's summary.
+        stop = ctx.agent_monitor is not None and ctx.agent_monitor(summary, state.params, network)
         progress(i, summary, step=summary["env_steps"])
-        # The framework's monitor (hold-out evaluation, early stopping) may end training here.
-        return ctx.agent_monitor is not None and ctx.agent_monitor(summary["env_steps"], state.params, network)
+        return stop
 
-    return train_ppo(params, env, ctx.key, recurrent=True, on_chunk=on_chunk)
+    return train_ppo(params, env, ctx.key, recurrent=True, seeds=ctx.seeds, on_chunk=on_chunk)

@@ -12,7 +12,6 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
-import distrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +20,7 @@ import optax
 from powerkit.agents.ppo.batch_env import BatchEnv, RolloutSummary
 from powerkit.agents.ppo.networks import FeedForwardActorCritic, RecurrentActorCritic
 from powerkit.config import PPOParams
+from powerkit.envs.spaces import ActionSpec
 from powerkit.errors import PowerkitError
 
 
@@ -78,9 +78,9 @@ def plan_ppo(cfg: PPOParams) -> PPOPlan:
     return PPOPlan(steps_per_update, updates_per_chunk, num_chunks)
 
 
-def make_network(cfg: PPOParams, num_actions: int, recurrent: bool):
+def make_network(cfg: PPOParams, action: ActionSpec, recurrent: bool):
     cls = RecurrentActorCritic if recurrent else FeedForwardActorCritic
-    return cls(num_actions=num_actions, hidden_size=cfg.hidden_size, activation=cfg.activation)
+    return cls(action=action, hidden_size=cfg.hidden_size, activation=cfg.activation)
 
 
 def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable]:
@@ -113,15 +113,16 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
     def rollout_step(carry, _):
         params, env_state, obs, done, hidden, ep_ret, key = carry
         key, k_act, k_env = jax.random.split(key, 3)
-        hidden, logits, value = network.apply(params, hidden, (obs[None], done[None]))
-        pi = distrax.Categorical(logits=logits[0])
+        hidden, pi, value = network.apply(params, hidden, (obs[None], done[None]))
         action = pi.sample(seed=k_act)
         log_prob = pi.log_prob(action)
-        next_obs, env_state, reward, next_done, level = env.step(k_env, env_state, action)
+        action, log_prob = action[0], log_prob[0]
+        # The unclipped sample is what the policy's log-prob is of; the env gets it clipped.
+        next_obs, env_state, reward, next_done, level = env.step(k_env, env_state, env.action_spec.to_env(action))
         ep_ret = ep_ret + reward
         finished = jnp.where(next_done, ep_ret, 0.0)
         ep_ret = jnp.where(next_done, 0.0, ep_ret)
-        tr = Transition(done, next_done, action, value[0], reward, log_prob, obs, level)
+        tr = Transition(done, next_done, action, value[0], reward * cfg.reward_scale, log_prob, obs, level)
         return (params, env_state, next_obs, next_done, hidden, ep_ret, key), (tr, finished)
 
     def gae(traj: Transition, last_value):
@@ -143,8 +144,7 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         return jax.lax.scan(step, last_value, traj, reverse=True)[1]
 
     def loss_fn(params, init_hidden, traj: Transition, advantages, targets):
-        _, logits, value = network.apply(params, init_hidden, (traj.obs, traj.reset))
-        pi = distrax.Categorical(logits=logits)
+        _, pi, value = network.apply(params, init_hidden, (traj.obs, traj.reset))
         log_prob = pi.log_prob(traj.action)
         value_clipped = traj.value + (value - traj.value).clip(-cfg.clip_eps, cfg.clip_eps)
         value_loss = 0.5 * jnp.maximum((value - targets) ** 2, (value_clipped - targets) ** 2).mean()
@@ -222,11 +222,19 @@ def make_chunk(update: Callable, updates_per_chunk: int) -> Callable:
 
 @dataclass
 class PPOResult:
+    """A trained agent, or ``seeds`` of them: then every leaf of ``params`` has a leading
+    seed axis and ``history`` holds seed means plus ``*_per_seed`` lists."""
+
     params: Any
     network: Any
     plan: PPOPlan
     history: list[dict[str, float]]
     final_state: PPOState | None
+    seeds: int = 1
+
+    def seed_params(self, i: int) -> Any:
+        """The params of seed ``i`` (the params themselves for a single-seed agent)."""
+        return self.params if self.seeds == 1 else jax.tree.map(lambda x: x[i], self.params)
 
     @property
     def env_steps(self) -> int:
@@ -246,25 +254,48 @@ def summarise_chunk(metrics: dict[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
+def summarise_seeds(metrics: dict[str, np.ndarray], seeds: int) -> dict[str, Any]:
+    """One chunk's metrics of ``seeds`` vmapped agents: seed means, and per-seed returns."""
+    per_seed = [summarise_chunk({k: v[s] for k, v in metrics.items()}) for s in range(seeds)]
+    out: dict[str, Any] = {}
+    for k in per_seed[0]:
+        values = np.asarray([p[k] for p in per_seed], np.float64)
+        # A seed with no finished episode in a chunk has no return; a NaN loss must show.
+        out[k] = (np.nanmean(values, 0) if k == "episode_return_mean" and np.isfinite(values).any()
+                  else values.mean(0)).tolist()
+    out["episode_return_mean_per_seed"] = [p["episode_return_mean"] for p in per_seed]
+    return out
+
+
 def train_ppo(
     cfg: PPOParams,
     env: BatchEnv,
     key: jax.Array,
     *,
     recurrent: bool,
+    seeds: int = 1,
     on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], bool | None] | None = None,
 ) -> PPOResult:
     """Train PPO on ``env``; ``on_chunk(i, plan, summary, state)`` runs on the host between
-    chunks and may return True to stop training there."""
+    chunks and may return True to stop training there.
+
+    ``seeds > 1`` trains that many independent agents (own init, own env and sampler
+    states) vmapped in one program; the env's weights are shared, not copied per seed.
+    """
     plan = plan_ppo(cfg)
-    network = make_network(cfg, env.num_actions, recurrent)
+    network = make_network(cfg, env.action_spec, recurrent)
     init, update = make_ppo(cfg, env, network)
-    chunk = jax.jit(make_chunk(update, plan.updates_per_chunk))
+    chunk = make_chunk(update, plan.updates_per_chunk)
+    if seeds > 1:
+        init, chunk = jax.vmap(init), jax.vmap(chunk)
+        key = jax.random.split(key, seeds)
+    chunk = jax.jit(chunk)
     state = jax.jit(init)(key)
     history = []
     for i in range(plan.num_chunks):
         state, metrics = chunk(state)
-        summary = summarise_chunk(jax.device_get(metrics))
+        metrics = jax.device_get(metrics)
+        summary = summarise_chunk(metrics) if seeds == 1 else summarise_seeds(metrics, seeds)
         summary["env_steps"] = (i + 1) * plan.updates_per_chunk * plan.steps_per_update
         if not np.isfinite(summary["loss/total"]):
             raise PowerkitError(
@@ -274,4 +305,4 @@ def train_ppo(
         history.append(summary)
         if on_chunk is not None and on_chunk(i, plan, summary, state):
             break
-    return PPOResult(state.params, network, plan, history, state)
+    return PPOResult(state.params, network, plan, history, state, seeds)
