@@ -1,4 +1,4 @@
-"""The ``powerkit`` command: run · validate · plugins · schema.
+"""The ``powerkit`` command: run · validate · report · plugins · schema.
 
 Only ``run`` imports the pipeline (and so JAX); the other commands must stay cheap, which
 is why heavy imports here are made inside the command functions.
@@ -22,39 +22,75 @@ def _print_problems(path: str, problems: Sequence[str]) -> None:
         print(problem, file=sys.stderr)
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    from powerkit.manifest import ManifestError, load_manifest
+def _split_targets(targets: Sequence[str]) -> tuple[list[str], list[str]]:
+    """``run``'s positionals: manifests, and ``KEY=VALUE`` overrides applied to each."""
+    manifests = [t for t in targets if "=" not in t]
+    overrides = [t for t in targets if "=" in t]
+    return manifests, overrides
 
-    try:
-        resolved = load_manifest(args.manifest, args.overrides)
-    except ManifestError as e:
-        _print_problems(args.manifest, e.problems)
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from powerkit.manifest import ManifestError
+    from powerkit.sweep import plan_runs
+
+    manifests, overrides = _split_targets(args.targets)
+    if not manifests:
+        print("error: give at least one MANIFEST", file=sys.stderr)
         return 2
     try:
-        from powerkit.pipeline import run_pipeline
+        plan = plan_runs(manifests, overrides, out=Path(args.out) if args.out else None)
+    except ManifestError as e:
+        _print_problems(getattr(e, "path", " ".join(manifests)), e.problems)
+        return 2
+    if args.dry_run:
+        plan.print()
+        return 0
+    try:
+        from powerkit.sweep import execute
     except ModuleNotFoundError as e:
-        if e.name != "powerkit.pipeline":
+        if e.name not in ("powerkit.pipeline", "jax"):
             raise
-        print("error: this powerkit has no pipeline (no module powerkit.pipeline)", file=sys.stderr)
+        print(f"error: cannot run pipelines here (no module {e.name})", file=sys.stderr)
         return 1
-    run_dir = run_pipeline(resolved, out=Path(args.out) if args.out else None,
-                           cache=None if args.no_cache else Path(args.cache))
-    print(run_dir)
+    outcome = execute(plan, cache=None if args.no_cache else Path(args.cache))
+    if args.report and outcome.finished:
+        from powerkit.report import write_report
+
+        root = outcome.finished[0] if plan.single else plan.root
+        print(write_report(outcome.finished, root))
+    print(outcome.finished[0] if plan.single else plan.root)
+    return 1 if outcome.failed else 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from powerkit.report import build_report, write_report
+
+    dirs = [Path(d) for d in args.dirs]
+    if args.format == "json":
+        report = build_report(dirs)
+        text = json.dumps(report, indent=2)
+        if args.out:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "report.json").write_text(text + "\n")
+        print(text)
+        return 0
+    print(write_report(dirs, Path(args.out) if args.out else dirs[0]))
     return 0
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from powerkit.manifest import ManifestError, load_manifest
+    from powerkit.manifest import ManifestError, load_sweep
 
     status = 0
     for path in args.manifests:
         try:
-            load_manifest(path, args.overrides or ())
+            cells = load_sweep(path, args.overrides or ())
         except ManifestError as e:
             _print_problems(path, e.problems)
             status = 2
         else:
-            print(f"{path}: ok")
+            print(f"{path}: ok" + (f" ({len(cells)} sweep cells)" if len(cells) > 1 else ""))
     return status
 
 
@@ -108,12 +144,17 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    run = sub.add_parser("run", help="run a manifest's pipeline", description="Run a manifest.")
-    run.add_argument("manifest", metavar="MANIFEST")
-    run.add_argument(
-        "overrides", nargs="*", metavar="KEY=VALUE", help="overrides, e.g. agent.params.lr=1e-3"
+    run = sub.add_parser(
+        "run", help="run manifests (and their sweeps)",
+        description="Run one or more manifests. A manifest with a `sweep:` section runs every cell "
+        "of its grid, one run directory each; stages with identical inputs are reused from the cache.",
     )
-    run.add_argument("--out", metavar="DIR", help="the run directory (default: runs/<name>/<run id>/)")
+    run.add_argument("targets", nargs="+", metavar="MANIFEST|KEY=VALUE",
+                     help="manifests, and overrides applied to each, e.g. agent.params.lr=1e-3")
+    run.add_argument("--out", metavar="DIR", help="the run directory; for several runs the folder that "
+                     "holds them (default: runs/<name>/<run id>/)")
+    run.add_argument("--dry-run", action="store_true", help="print the runs (cells) and their directories; run nothing")
+    run.add_argument("--report", action="store_true", help="write report.md (powerkit report) when done")
     run.add_argument("--cache", metavar="DIR", default="runs/.cache",
                      help="stage cache: datasets and ensembles reused across runs with identical inputs "
                           "(default: runs/.cache)")
@@ -132,6 +173,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     validate.set_defaults(func=_cmd_validate)
 
+    report = sub.add_parser(
+        "report", help="tables and plots from finished runs",
+        description="Collect every results.json under DIR... and write report.md with PNG plots "
+        "(return vs data ratio per sampler with 95% CIs, learning curves, world-model losses per ratio, "
+        "the exploitation gap), or the same numbers as JSON.",
+    )
+    report.add_argument("dirs", nargs="+", metavar="DIR")
+    report.add_argument("--out", metavar="DIR", help="where report.md and the plots go (default: the first DIR)")
+    report.add_argument("--format", choices=("md", "json"), default="md",
+                        help="md: report.md and PNGs; json: the numbers on stdout (and report.json with --out)")
+    report.set_defaults(func=_cmd_report)
+
     plugins = sub.add_parser("plugins", help="list registered components")
     plugins.add_argument("--json", action="store_true", help="print JSON instead of a table")
     plugins.set_defaults(func=_cmd_plugins)
@@ -148,7 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # argparse stops filling a nargs="*" positional at the first option, so overrides
     # written after `--out DIR` arrive here; they are still overrides.
     if extra and args.command == "run" and not any(a.startswith("-") for a in extra):
-        args.overrides = [*args.overrides, *extra]
+        args.targets = [*args.targets, *extra]
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:

@@ -96,6 +96,21 @@ class WorldModelStage(StageSpec):
     ensemble: EnsembleSpec = Field(default_factory=EnsembleSpec)
 
 
+class EvaluateStage(StageSpec):
+    """The evaluate stage also sets how many agents are trained (seeds) and how often the
+    real env is visited while they train (for learning curves only, never for selection)."""
+
+    seeds: int = Field(
+        1, ge=1, description="Independent agents trained vmapped in one program (own init and "
+        "sampler state, shared world models), each evaluated on `params.episodes` real-env episodes; "
+        "their returns are aggregated with rliable (IQM, mean, median, 95% bootstrap CIs).",
+    )
+    curve_episodes: int = Field(
+        8, ge=0, description="Real-env episodes per seed after every training chunk, for the "
+        "learning curve and the exploitation gap in reports; 0 turns it off. Never used to select.",
+    )
+
+
 class Manifest(BaseModel):
     """A whole experiment: a name, a seed, and one spec per stage."""
 
@@ -110,7 +125,22 @@ class Manifest(BaseModel):
     world_model: WorldModelStage
     sampler: StageSpec
     agent: AgentStage
-    evaluate: StageSpec
+    evaluate: EvaluateStage
+    sweep: dict[str, list[Any]] | None = Field(
+        None, description="A grid over override keys, e.g. {sampler.plugin: [wm, dr], "
+        "dataset.params.ratio: [5, 100]}: `powerkit run` runs every cell, one run directory each, "
+        "reusing cached stages whose inputs are identical.",
+    )
+
+    @field_validator("sweep")
+    @classmethod
+    def _sweep_lists(cls, value):
+        for key, values in (value or {}).items():
+            if not values:
+                raise ValueError(f"{key}: give at least one value")
+            if key.split(".")[0] in ("sweep", "name"):
+                raise ValueError(f"{key}: cannot be swept")
+        return value
 
     def cross_stage_problems(self) -> list[tuple[Loc, str]]:
         """Rules that span stages (each reported at the path a user would change)."""
@@ -118,6 +148,10 @@ class Manifest(BaseModel):
         if "early_stopping" in self.agent.model_fields_set and self.world_model.ensemble.holdout == 0:
             problems.append((("agent", "early_stopping"),
                              "needs hold-out members: set world_model.ensemble.holdout > 0"))
+        if self.world_model.ensemble.holdout > 0 and self.evaluate.seeds > 1:
+            problems.append((("evaluate", "seeds"),
+                             "hold-out early stopping selects one checkpoint per run and is not "
+                             "available with several seeds yet: use seeds: 1, or holdout: 0"))
         return problems
 
 
@@ -177,6 +211,92 @@ def load_manifest(
     cfg = _apply_overrides(cfg, overrides)
     data = _resolve(cfg)
     return validate_manifest(data, registry=registry, source=path)
+
+
+@dataclass(frozen=True)
+class SweepCell:
+    """One run of a sweep: its id (``""`` when the manifest has no sweep), the override
+    values that make it, and its validated manifest (without the ``sweep`` section)."""
+
+    id: str
+    values: dict[str, Any]
+    resolved: ResolvedManifest
+
+
+def load_sweep(
+    path: str | Path, overrides: Sequence[str] = (), registry: Registry | None = None
+) -> list[SweepCell]:
+    """Every cell of the manifest's ``sweep`` grid, each validated; a manifest without a
+    sweep is one cell. Problems of all cells are reported at once (a problem every cell
+    shares once, the others with the cell that has them)."""
+    import itertools
+
+    path = Path(path)
+    cfg = _apply_overrides(_read_yaml(path), overrides)
+    grid: dict[str, list[Any]] = {}
+    if cfg.get("sweep") is not None:
+        sweep = _resolve(OmegaConf.create({"sweep": cfg.sweep}))["sweep"]
+        if not isinstance(sweep, dict) or not all(isinstance(v, list) and v for v in sweep.values()):
+            raise ManifestError("sweep: expected a mapping of override keys to non-empty lists, "
+                                "e.g. {sampler.plugin: [wm, dr], dataset.params.ratio: [5, 100]}")
+        bad = [k for k in sweep if str(k).split(".")[0] in ("sweep", "name")]
+        if bad:
+            raise ManifestError([f"sweep.{k}: cannot be swept" for k in bad])
+        grid = {str(k): v for k, v in sweep.items()}
+    base = cfg.copy()
+    if "sweep" in base:
+        base.pop("sweep")
+    names = _short_names(list(grid))
+    cells: list[SweepCell] = []
+    problems: list[tuple[str, list[str]]] = []
+    for combo in itertools.product(*grid.values()) if grid else [()]:
+        values = dict(zip(grid, combo))
+        cell_id = ",".join(f"{names[k]}={_id_value(v)}" for k, v in values.items())
+        cell_cfg = base.copy()
+        for key, value in values.items():
+            OmegaConf.update(cell_cfg, key, value, merge=False)
+        try:
+            resolved = validate_manifest(_resolve(cell_cfg), registry=registry, source=path)
+        except ManifestError as e:
+            problems.append((cell_id, e.problems))
+            continue
+        cells.append(SweepCell(cell_id, values, resolved))
+    if problems:
+        n_cells = len(cells) + len(problems)
+        counts: dict[str, int] = {}
+        for _, ps in problems:
+            for p in dict.fromkeys(ps):
+                counts[p] = counts.get(p, 0) + 1
+        out: list[str] = []
+        for cell_id, ps in problems:
+            for p in ps:
+                line = p if counts[p] == n_cells else f"{p} (sweep cell {cell_id})"
+                if line not in out:
+                    out.append(line)
+        raise ManifestError(out)
+    return cells
+
+
+def _short_names(keys: list[str]) -> dict[str, str]:
+    """The shortest dotted suffix of each key that tells it apart from the others; a
+    stage's plugin is named by its stage (``sampler.plugin`` → ``sampler``)."""
+    out = {}
+    for key in keys:
+        parts = key.split(".")
+        if len(parts) == 2 and parts[1] == "plugin" and sum(k.split(".")[0] == parts[0] for k in keys if k.endswith(".plugin")) == 1:
+            out[key] = parts[0]
+            continue
+        for n in range(1, len(parts) + 1):
+            short = ".".join(parts[-n:])
+            if sum(k == short or k.endswith("." + short) for k in keys) == 1:
+                break
+        out[key] = short
+    return out
+
+
+def _id_value(value: Any) -> str:
+    text = str(value).replace("/", "_").replace(" ", "")
+    return "".join(c if c.isalnum() or c in "._-" else "_" for c in text)
 
 
 def validate_manifest(
@@ -446,7 +566,12 @@ def manifest_json_schema(registry: Registry | None = None) -> dict[str, Any]:
                 param_models.append(component.params)
     # One call for every model, so their $defs share one namespace (pydantic renames
     # clashing class names) and every "#/$defs/..." ref resolves from the document root.
-    ours = [Manifest, StageSpec, WorldModelStage, EnsembleSpec]
+    stage_models = {stage: Manifest.model_fields[stage].annotation for stage in STAGE_KINDS}
+    # Framework-level keys beside plugin/params (world_model.ensemble, evaluate.seeds, ...).
+    extra_fields = {stage: {n: f for n, f in model.model_fields.items() if n not in StageSpec.model_fields}
+                    for stage, model in stage_models.items()}
+    nested = [f.annotation for fields in extra_fields.values() for f in fields.values() if _is_model(f.annotation)]
+    ours = [Manifest, StageSpec, *dict.fromkeys(list(stage_models.values()) + nested)]
     models = ours + [m for m in param_models if m not in ours]
     keys, top = models_json_schema(
         [(m, "validation") for m in models], ref_template="#/$defs/{model}"
@@ -457,7 +582,7 @@ def manifest_json_schema(registry: Registry | None = None) -> dict[str, Any]:
 
     for stage, kind in STAGE_KINDS.items():
         components = registry.components(kind)
-        base = StageSpec if stage != "world_model" else WorldModelStage
+        base = stage_models[stage]
         properties: dict[str, Any] = {
             "plugin": {
                 "type": "string",
@@ -466,8 +591,11 @@ def manifest_json_schema(registry: Registry | None = None) -> dict[str, Any]:
             },
             "params": {"type": "object", "default": {}, "description": "The plugin's params."},
         }
-        if base is WorldModelStage:
-            properties["ensemble"] = {"$ref": f"#/$defs/{ref_name[EnsembleSpec]}"}
+        for name, field in extra_fields[stage].items():
+            if _is_model(field.annotation):
+                properties[name] = {"$ref": f"#/$defs/{ref_name[field.annotation]}"}
+            else:
+                properties[name] = defs[ref_name[base]]["properties"][name]
         branches = []
         for c in components:
             params_ref = {"$ref": f"#/$defs/{ref_name[c.params]}"}
@@ -491,7 +619,7 @@ def manifest_json_schema(registry: Registry | None = None) -> dict[str, Any]:
         root["properties"][stage] = stage_schema
 
     # The generic stage models are now inlined per stage; drop their unused defs.
-    for model in (StageSpec, WorldModelStage):
+    for model in dict.fromkeys([StageSpec, *stage_models.values()]):
         if model not in param_models:
             defs.pop(ref_name[model], None)
     schema = {

@@ -1,0 +1,149 @@
+"""Sweeps (grid cells, stage reuse, dry run, resume), vmapped seeds, data ratios and the
+report, on experiments/tiny/sweep.yaml (2 samplers × 2 ratios × 2 seeds)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from powerkit.cli import main
+from powerkit.manifest import ManifestError, load_sweep
+
+SWEEP = Path(__file__).parent.parent / "experiments" / "tiny" / "sweep.yaml"
+CELLS = ["sampler=wm,ratio=20", "sampler=wm,ratio=100", "sampler=dr,ratio=20", "sampler=dr,ratio=100"]
+
+
+def test_sweep_cells_are_the_grid_each_validated():
+    cells = load_sweep(SWEEP)
+    assert [c.id for c in cells] == CELLS
+    assert cells[1].values == {"sampler.plugin": "wm", "dataset.params.ratio": 100}
+    assert cells[2].resolved.manifest.sampler.plugin == "dr"
+    assert cells[2].resolved.params_of("dataset").ratio == 20
+    assert "sweep" not in cells[0].resolved.data  # a cell is a plain, reproducible manifest
+
+
+def test_a_problem_of_some_cells_names_them_and_a_shared_one_appears_once():
+    with pytest.raises(ManifestError) as e:
+        load_sweep(SWEEP, ["sampler.params.member=0"])  # wm has `member`, dr does not
+    assert e.value.problems == [
+        "sampler.params.member: unknown field (sweep cell sampler=dr,ratio=20)",
+        "sampler.params.member: unknown field (sweep cell sampler=dr,ratio=100)",
+    ]
+    with pytest.raises(ManifestError) as e:
+        load_sweep(SWEEP, ["evaluate.seedz=3"])
+    assert e.value.problems == ["evaluate.seedz: unknown field (did you mean 'seeds'?)"]
+
+
+def test_dry_run_lists_the_cells_and_runs_nothing(tmp_path, capsys):
+    assert main(["run", str(SWEEP), "--dry-run", "--out", str(tmp_path / "s")]) == 0
+    out = capsys.readouterr().out
+    assert "4 run(s)" in out
+    for cell in CELLS:
+        assert str(tmp_path / "s" / cell) in out
+    assert not (tmp_path / "s").exists()
+
+
+def test_seeds_with_holdout_early_stopping_is_refused():
+    with pytest.raises(ManifestError) as e:
+        load_sweep(SWEEP, ["world_model.ensemble.holdout=2"])
+    assert any(p.startswith("evaluate.seeds: hold-out early stopping") for p in e.value.problems)
+
+
+@pytest.fixture(scope="module")
+def sweep_run(tmp_path_factory, stage_cache):
+    out = tmp_path_factory.mktemp("sweep") / "tiny"
+    assert main(["run", str(SWEEP), "--out", str(out), "--cache", str(stage_cache), "--report"]) == 0
+    return out
+
+
+def results(cell_dir: Path) -> dict:
+    return json.loads((cell_dir / "results.json").read_text())
+
+
+def test_every_cell_has_its_run_directory(sweep_run):
+    for cell in CELLS:
+        r = results(sweep_run / cell)
+        sampler, ratio = cell.split(",")
+        assert r["agent"]["sampler"] == sampler.split("=")[1]
+        assert r["dataset"]["ratio"] == float(ratio.split("=")[1])
+
+
+def test_expensive_stages_are_made_once_and_reused(sweep_run):
+    stages = {cell: json.loads((sweep_run / cell / "stages.json").read_text()) for cell in CELLS}
+    # One dataset for all four cells (made by the first); one ensemble per ratio (made by wm's cells).
+    assert ["cached" in stages[c]["dataset"] for c in CELLS] == [False, True, True, True]
+    assert ["cached" in stages[c]["world_models"] for c in CELLS] == [False, False, True, True]
+    assert stages["sampler=dr,ratio=20"]["world_models"]["cached"] != stages["sampler=dr,ratio=100"]["world_models"]["cached"]
+
+
+def test_ratio_subsamples_the_world_models_training_data(sweep_run):
+    r20, r100 = results(sweep_run / CELLS[0]), results(sweep_run / CELLS[1])
+    assert r20["dataset"]["full_transitions"] == r100["dataset"]["full_transitions"] == 10000
+    assert r20["dataset"]["transitions"] == 2000 and r100["dataset"]["transitions"] == 10000
+    # Less data, a worse model: the sparse ensemble's validation loss is the higher.
+    assert r20["world_models"]["val_loss_mean"] > r100["world_models"]["val_loss_mean"]
+
+
+def test_seeds_are_independent_agents_aggregated_with_rliable(sweep_run):
+    from scipy import stats
+
+    ev = results(sweep_run / "sampler=dr,ratio=100")["eval"]
+    assert ev["seeds"] == 2 and len(ev["returns"]) == 2 and len(ev["returns"][0]) == 8
+    seed_means = np.asarray(ev["seed_return_means"])
+    np.testing.assert_allclose(seed_means, np.mean(ev["returns"], 1))
+    agg = ev["aggregate"]
+    assert agg["seeds"] == 2
+    assert agg["iqm"]["point"] == pytest.approx(stats.trim_mean(seed_means, 0.25))
+    assert agg["median"]["point"] == pytest.approx(np.median(seed_means))
+    for m in ("iqm", "mean", "median"):
+        assert agg[m]["ci_low"] <= agg[m]["point"] <= agg[m]["ci_high"]
+    curve = results(sweep_run / "sampler=dr,ratio=100")["agent"]["curve"]
+    assert len(curve["env_steps"]) == len(curve["real_return"]) == len(curve["in_model_return"]) == 3
+    assert len(curve["real_return_per_seed"][0]) == 2
+
+
+def test_report_numbers_are_the_runs_results(sweep_run):
+    report = json.loads((sweep_run / "report.json").read_text())
+    assert report["runs"] == 4
+    rows = {(r["sampler"], r["ratio"]): r for r in report["returns"]}
+    for cell in CELLS:
+        r = results(sweep_run / cell)
+        row = rows[(r["agent"]["sampler"], r["dataset"]["ratio"])]
+        assert row["iqm"] == r["eval"]["aggregate"]["iqm"]
+        assert row["seed_return_means"] == r["eval"]["seed_return_means"]
+        assert row["transitions"] == r["dataset"]["transitions"]
+        curve = r["agent"]["curve"]
+        half = len(curve["env_steps"]) // 2
+        gap = np.mean(np.subtract(curve["in_model_return"], curve["real_return"])[half:])
+        assert row["exploitation_gap"] == pytest.approx(gap)
+    wm = {w["ratio"]: w for w in report["world_models"]}
+    r20 = results(sweep_run / CELLS[0])["world_models"]
+    assert wm[20.0]["val_loss_mean"] == pytest.approx(r20["val_loss_mean"])
+    assert wm[20.0]["train_loss_median"] == pytest.approx(np.median(r20["train_loss"]))
+    md = (sweep_run / "report.md").read_text()
+    for name in report["plots"]["CartPole-v1"]:
+        assert (sweep_run / name).stat().st_size > 1000 and f"]({name})" in md
+    iqm = rows[("dr", 100.0)]["iqm"]["point"]
+    assert f"| CartPole-v1 | dr | 100 | 10000 | 2 | {iqm:.1f} [" in md
+
+
+def test_report_json_format_prints_the_same_numbers(sweep_run, capsys):
+    assert main(["report", str(sweep_run), "--format", "json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    saved = json.loads((sweep_run / "report.json").read_text())
+    assert printed["returns"] == saved["returns"]
+
+
+def test_running_a_finished_sweep_again_skips_every_cell(sweep_run, stage_cache, capsys):
+    before = {c: (sweep_run / c / "results.json").stat().st_mtime_ns for c in CELLS}
+    assert main(["run", str(SWEEP), "--out", str(sweep_run), "--cache", str(stage_cache)]) == 0
+    assert "already finished" in capsys.readouterr().err
+    assert before == {c: (sweep_run / c / "results.json").stat().st_mtime_ns for c in CELLS}
+
+
+def test_report_of_a_directory_without_runs_is_a_clear_error(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 1
+    assert "no results.json" in capsys.readouterr().err
