@@ -1,0 +1,44 @@
+# The classic-control study, Acrobot-v1. Table 7's Acrobot column: lr 5e-4, 16 envs,
+# entropy 0.01, γ 0.99 — here with 32 envs per agent and lr 1e-3 (as our CartPole agent),
+# because the GRU's backprop-through-time dominates on a CPU and wants wider batches.
+name: study-acrobot
+seed: 0
+
+env:
+  plugin: gymnax
+  params:
+    env_id: Acrobot-v1
+
+dataset:
+  plugin: curated
+  params:
+    transitions: 100000        # Table 1: 1.02e5
+    checkpoints: 10
+
+world_model:
+  plugin: mlp
+  ensemble:
+    members: 5
+  params:
+    hidden_sizes: [200, 200, 200]
+    epochs: 8
+
+sampler:
+  plugin: dr
+
+agent:
+  plugin: ppo_rnn
+  params:
+    total_timesteps: 150000
+    log_chunks: 10
+
+evaluate:
+  plugin: real_env
+  seeds: 5
+  curve_episodes: 8
+  params:
+    episodes: 50
+
+sweep:
+  sampler.plugin: [wm, dr, plr_pvl]
+  dataset.params.ratio: [5, 100]
