@@ -105,6 +105,11 @@ class EvaluateStage(StageSpec):
         "sampler state, shared world models), each evaluated on `params.episodes` real-env episodes; "
         "their returns are aggregated with rliable (IQM, mean, median, 95% bootstrap CIs).",
     )
+    seed_parallelism: Literal["auto", "vmap", "loop"] = Field(
+        "auto", description="vmap: every seed in one vmapped program (the choice on a GPU, where memory "
+        "allows); loop: one seed after another through one compiled single-seed program (2.5x faster "
+        "on a 2-core CPU, see benchmarks/seeds.py); auto: vmap on an accelerator, loop on a CPU.",
+    )
     curve_episodes: int = Field(
         8, ge=0, description="Real-env episodes per seed after every training chunk, for the "
         "learning curve and the exploitation gap in reports; 0 turns it off. Never used to select.",

@@ -43,7 +43,8 @@ class StageContext:
     # may add what it measured to ``summary`` (logged with the chunk) and returns True to stop
     # training (hold-out early stopping). None when there is nothing to watch.
     agent_monitor: Callable[[dict, Any, Any], bool] | None = None
-    seeds: int = 1  # agents the agent stage trains, vmapped (evaluate.seeds)
+    seeds: int = 1  # agents the agent stage trains (evaluate.seeds)
+    vmap_seeds: bool = True  # in one vmapped program, or one after another (evaluate.seed_parallelism)
 
     def progress_callback(self, stage: str, total: int | None) -> Callable[..., None]:
         """``fn(i, metrics, step=i)``: logs ``metrics`` and advances a progress bar to ``i + 1``."""
@@ -55,6 +56,15 @@ class StageContext:
                 self.progress.update(task, completed=i + 1)
 
         return report
+
+
+def vmap_seeds(parallelism: str) -> bool:
+    """``auto``: vmap seeds on an accelerator; on a CPU run them one after another, which
+    benchmarks/seeds.py measures 2.5x faster here (XLA:CPU's batched matmuls for per-seed
+    GRU weights are slow)."""
+    if parallelism == "auto":
+        return jax.default_backend() != "cpu"
+    return parallelism == "vmap"
 
 
 def new_run_dir(name: str, root: Path = Path("runs")) -> Path:
@@ -194,7 +204,7 @@ def run_pipeline(
             # Every monitor sees every chunk (no short-circuit), then any may stop training.
             ctx.agent_monitor = (lambda summary, params, network: any(
                 [mon(summary, params, network) for mon in monitors])) if monitors else None
-            ctx.seeds = seeds
+            ctx.seeds, ctx.vmap_seeds = seeds, vmap_seeds(m.evaluate.seed_parallelism)
             agent, secs = timed("agent", lambda c: factory(agent_params, c, batch_env))
             ctx.agent_monitor, ctx.seeds = None, 1
             save_agent(run_dir, agent)

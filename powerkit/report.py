@@ -162,6 +162,26 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
             fig.savefig(out / name, dpi=100)
             plt.close(fig)
             files.append(name)
+        # Exploitation gap per sampler against the data ratio (Figure 3's single model vs ensemble).
+        gaps = [r for r in rows if r["exploitation_gap"] is not None]
+        if gaps:
+            fig, ax = plt.subplots(figsize=(6, 4))
+            for sampler in sorted({r["sampler"] for r in gaps}):
+                pts = sorted((r for r in gaps if r["sampler"] == sampler), key=lambda r: r["ratio"])
+                ax.plot([p["ratio"] for p in pts], [p["exploitation_gap"] for p in pts], marker="o", label=sampler,
+                        lw=2.5 if sampler == SINGLE_MODEL else 1.5)
+            ax.axhline(0.0, color="grey", lw=0.8)
+            if len(ratios) > 1:
+                ax.set_xscale("log")
+            ax.set_xlabel("% of dataset")
+            ax.set_ylabel("in-model minus real-env return")
+            ax.set_title(f"{env}: exploitation gap")
+            ax.legend()
+            name = f"exploitation_gap_{_safe(env)}.png"
+            fig.tight_layout()
+            fig.savefig(out / name, dpi=100)
+            plt.close(fig)
+            files.append(name)
         # Learning curves, one panel per ratio: real (solid) and in-model (dashed) return.
         curves = [c for c in report["curves"] if c["env"] == env and c.get("env_steps")]
         if curves:

@@ -42,3 +42,22 @@ def test_gru_hidden_state_resets_at_episode_starts():
     np.testing.assert_allclose(logits[3:], fresh, rtol=1e-5, atol=1e-6)
     no_reset = net.apply(params, h0, (obs, jnp.zeros((6, 1), bool)))[1].logits
     assert not np.allclose(no_reset[3:], fresh)
+
+
+def test_seeds_vmapped_and_looped_train_the_same_independent_agents(cartpole_env):
+    from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
+    from powerkit.agents.ppo.train import train_ppo
+    from powerkit.config import RecurrentPPOParams
+
+    cfg = RecurrentPPOParams(num_envs=4, num_steps=16, total_timesteps=4 * 16 * 4, log_chunks=2, hidden_size=16)
+    env = GymnaxBatchEnv(cartpole_env, cfg.num_envs)
+    key = jax.random.PRNGKey(3)
+    vmapped = train_ppo(cfg, env, key, recurrent=True, seeds=2, vmap_seeds=True)
+    looped = train_ppo(cfg, env, key, recurrent=True, seeds=2, vmap_seeds=False)
+    for a, b in zip(jax.tree.leaves(vmapped.params), jax.tree.leaves(looped.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # The seeds are different agents, and a seed's params are the single-seed layout.
+    leaf = jax.tree.leaves(vmapped.params)[0]
+    assert leaf.shape[0] == 2 and not np.allclose(leaf[0], leaf[1])
+    assert jax.tree.leaves(vmapped.seed_params(1))[0].shape == leaf.shape[1:]
+    assert len(vmapped.history[-1]["episode_return_mean_per_seed"]) == 2

@@ -19,4 +19,5 @@ def train_power_agent(params: RecurrentPPOParams, ctx, env) -> PPOResult:
         progress(i, summary, step=summary["env_steps"])
         return stop
 
-    return train_ppo(params, env, ctx.key, recurrent=True, seeds=ctx.seeds, on_chunk=on_chunk)
+    return train_ppo(params, env, ctx.key, recurrent=True, seeds=ctx.seeds, vmap_seeds=ctx.vmap_seeds,
+                     on_chunk=on_chunk)

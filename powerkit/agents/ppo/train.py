@@ -274,23 +274,38 @@ def train_ppo(
     *,
     recurrent: bool,
     seeds: int = 1,
+    vmap_seeds: bool = True,
     on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], bool | None] | None = None,
 ) -> PPOResult:
     """Train PPO on ``env``; ``on_chunk(i, plan, summary, state)`` runs on the host between
     chunks and may return True to stop training there.
 
     ``seeds > 1`` trains that many independent agents (own init, own env and sampler
-    states) vmapped in one program; the env's weights are shared, not copied per seed.
+    states; the env's weights are shared, not copied per seed): vmapped in one program,
+    or with ``vmap_seeds=False`` one after another through the single-seed program, chunk
+    by chunk, so ``on_chunk`` sees the same stacked state either way.
     """
     plan = plan_ppo(cfg)
     network = make_network(cfg, env.action_spec, recurrent)
     init, update = make_ppo(cfg, env, network)
     chunk = make_chunk(update, plan.updates_per_chunk)
-    if seeds > 1:
+    keys = jax.random.split(key, seeds) if seeds > 1 else key
+    if seeds > 1 and vmap_seeds:
         init, chunk = jax.vmap(init), jax.vmap(chunk)
-        key = jax.random.split(key, seeds)
-    chunk = jax.jit(chunk)
-    state = jax.jit(init)(key)
+    if seeds > 1 and not vmap_seeds:
+        one_chunk, one_init = jax.jit(chunk), jax.jit(init)
+
+        def stack(trees):
+            return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+        def chunk(state):
+            outs = [one_chunk(jax.tree.map(lambda x: x[s], state)) for s in range(seeds)]
+            return stack([o[0] for o in outs]), stack([o[1] for o in outs])
+
+        state = stack([one_init(k) for k in keys])
+    else:
+        chunk = jax.jit(chunk)
+        state = jax.jit(init)(keys)
     history = []
     for i in range(plan.num_chunks):
         state, metrics = chunk(state)
