@@ -40,6 +40,26 @@ def cartpole_env():
     return make_env(GymnaxEnvParams())
 
 
+class UniformNet:
+    """The actor-critic interface (``apply``, ``initial_hidden``) with a uniform policy."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def apply(self, params, hidden, inputs):
+        import jax.numpy as jnp
+
+        obs, _ = inputs
+        spec = self.env.action_spec
+        pi = spec.distribution(jnp.zeros(obs.shape[:-1] + (spec.size,)))
+        return hidden, pi, jnp.zeros(obs.shape[:-1])
+
+    def initial_hidden(self, n):
+        import jax.numpy as jnp
+
+        return jnp.zeros((n, 0))
+
+
 @pytest.fixture(scope="session")
 def random_cartpole_data(cartpole_env):
     """20k CartPole transitions from a uniformly random policy (no PPO: fast, broad states)."""
@@ -51,17 +71,7 @@ def random_cartpole_data(cartpole_env):
     from powerkit.data.transitions import Transitions
 
     env = cartpole_env
-
-    class RandomNet:  # the collect() policy interface with a uniform policy
-        def apply(self, params, hidden, inputs):
-            obs, _ = inputs
-            pi = env.action_spec.distribution(jnp.zeros(obs.shape[:-1] + (env.action_spec.size,)))
-            return hidden, pi, jnp.zeros(obs.shape[:-1])
-
-        def initial_hidden(self, n):
-            return jnp.zeros((n, 0))
-
-    rows = jax.device_get(jax.jit(lambda k: collect(env, RandomNet(), None, k, 64, 320))(jax.random.PRNGKey(0)))
+    rows = jax.device_get(jax.jit(lambda k: collect(env, UniformNet(env), None, k, 64, 320))(jax.random.PRNGKey(0)))
     flat = {k: np.swapaxes(v, 0, 1).reshape(-1, *v.shape[2:]) for k, v in rows.items()}
     return Transitions(
         obs=flat["obs"], action=flat["action"].astype(np.int32), reward=flat["reward"],

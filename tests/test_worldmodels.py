@@ -4,6 +4,7 @@ import numpy as np
 
 from powerkit.config import MLPWorldModelParams
 from powerkit.worldmodels import train as wm_train
+from powerkit.envs.spaces import ActionSpec
 from powerkit.worldmodels.mlp import MLPSpec, apply_grouped, apply_member, predict_member
 
 
@@ -13,7 +14,7 @@ def _arrays(spec, data):
 
 
 def test_vmapped_training_matches_each_member_trained_alone(random_cartpole_data):
-    spec = MLPSpec(4, 2, (32, 32))
+    spec = MLPSpec(4, ActionSpec(discrete=True, size=2), (32, 32))
     cfg = MLPWorldModelParams(hidden_sizes=[32, 32], epochs=2, batch_size=256)
     small = wm_train._subset(random_cartpole_data, np.arange(4096))
     arrays, targets = _arrays(spec, small)
@@ -43,16 +44,9 @@ def test_members_differ_in_params_and_predictions(trained_ensemble, random_cartp
 def test_trained_ensemble_predicts_held_out_transitions(trained_ensemble, cartpole_env):
     """Fresh transitions the models never saw (another key): small error, same terminations."""
     from powerkit.data.curation import collect
+    from tests.conftest import UniformNet
 
-    class RandomNet:
-        def apply(self, params, hidden, inputs):
-            obs, _ = inputs
-            return hidden, jnp.zeros(obs.shape[:-1] + (2,)), jnp.zeros(obs.shape[:-1])
-
-        def initial_hidden(self, n):
-            return jnp.zeros((n, 0))
-
-    rows = jax.device_get(collect(cartpole_env, RandomNet(), None, jax.random.PRNGKey(99), 32, 64))
+    rows = jax.device_get(collect(cartpole_env, UniformNet(cartpole_env), None, jax.random.PRNGKey(99), 32, 64))
     obs, act = rows["obs"].reshape(-1, 4), rows["action"].reshape(-1)
     true_next, terminated = rows["next_obs"].reshape(-1, 4), rows["terminated"].reshape(-1)
     true_delta = true_next - obs

@@ -14,7 +14,7 @@ dataset:
     transitions: 20000
     checkpoints: 5
     ppo:
-      total_timesteps: 400000
+      total_timesteps: 1000000
       num_envs: 32
       gamma: 0.95
       ent_coef: 0.0
