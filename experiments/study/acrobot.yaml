@@ -41,4 +41,4 @@ evaluate:
 
 sweep:
   sampler.plugin: [wm, dr, plr_pvl]
-  dataset.params.ratio: [5, 100]
+  dataset.params.ratio: [1, 5, 100]

@@ -42,4 +42,4 @@ evaluate:
 
 sweep:
   sampler.plugin: [wm, dr]
-  dataset.params.ratio: [5, 100]
+  dataset.params.ratio: [1, 5, 100]
