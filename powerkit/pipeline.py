@@ -206,7 +206,7 @@ def run_pipeline(
                 [mon(summary, params, network) for mon in monitors])) if monitors else None
             ctx.seeds, ctx.vmap_seeds = seeds, vmap_seeds(m.evaluate.seed_parallelism)
             agent, secs = timed("agent", lambda c: factory(agent_params, c, batch_env))
-            ctx.agent_monitor, ctx.seeds = None, 1
+            ctx.agent_monitor, ctx.seeds, ctx.vmap_seeds = None, 1, True
             save_agent(run_dir, agent)
             if holdout is not None:
                 holdout.save()

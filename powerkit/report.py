@@ -132,6 +132,35 @@ def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
+def _save(plt, fig, out: Path, name: str) -> str:
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=100)
+    plt.close(fig)
+    return name
+
+
+def _vs_ratio(plt, out: Path, rows: list[dict], value, title: str, ylabel: str, name: str,
+              band=None, zero_line: bool = False) -> str:
+    """One line per sampler of ``value(row)`` against the data ratio (log axis)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for sampler in sorted({r["sampler"] for r in rows}):
+        pts = sorted((r for r in rows if r["sampler"] == sampler), key=lambda r: r["ratio"])
+        x = [p["ratio"] for p in pts]
+        ax.plot(x, [value(p) for p in pts], marker="o", label=sampler, lw=2.5 if sampler == SINGLE_MODEL else 1.5)
+        if band is not None:
+            low, high = zip(*(band(p) for p in pts))
+            ax.fill_between(x, low, high, alpha=0.2)
+    if zero_line:
+        ax.axhline(0.0, color="grey", lw=0.8)
+    if len({r["ratio"] for r in rows}) > 1:
+        ax.set_xscale("log")
+    ax.set_xlabel("% of dataset")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend()
+    return _save(plt, fig, out, name)
+
+
 def _plots(report: dict, out: Path) -> dict[str, list[str]]:
     import matplotlib
 
@@ -144,44 +173,17 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
         rows = [r for r in report["returns"] if r["env"] == env]
         files = made.setdefault(env, [])
         ratios = sorted({r["ratio"] for r in rows})
-        # Return vs data ratio per sampler (Figure 5).
+        # Return vs data ratio per sampler (Figure 5), and the exploitation gap per sampler
+        # (Figure 3's single model vs ensemble).
         if len(ratios) > 1:
-            fig, ax = plt.subplots(figsize=(6, 4))
-            for sampler in sorted({r["sampler"] for r in rows}):
-                pts = sorted((r for r in rows if r["sampler"] == sampler), key=lambda r: r["ratio"])
-                x = [p["ratio"] for p in pts]
-                ax.plot(x, [p["iqm"]["point"] for p in pts], marker="o", label=sampler)
-                ax.fill_between(x, [p["iqm"]["ci_low"] for p in pts], [p["iqm"]["ci_high"] for p in pts], alpha=0.2)
-            ax.set_xscale("log")
-            ax.set_xlabel("% of dataset")
-            ax.set_ylabel("real-env return (IQM, 95% CI)")
-            ax.set_title(env)
-            ax.legend()
-            name = f"return_vs_ratio_{_safe(env)}.png"
-            fig.tight_layout()
-            fig.savefig(out / name, dpi=100)
-            plt.close(fig)
-            files.append(name)
-        # Exploitation gap per sampler against the data ratio (Figure 3's single model vs ensemble).
+            files.append(_vs_ratio(plt, out, rows, lambda r: r["iqm"]["point"], f"{env}",
+                                   "real-env return (IQM, 95% CI)", f"return_vs_ratio_{_safe(env)}.png",
+                                   band=lambda r: (r["iqm"]["ci_low"], r["iqm"]["ci_high"])))
         gaps = [r for r in rows if r["exploitation_gap"] is not None]
         if gaps:
-            fig, ax = plt.subplots(figsize=(6, 4))
-            for sampler in sorted({r["sampler"] for r in gaps}):
-                pts = sorted((r for r in gaps if r["sampler"] == sampler), key=lambda r: r["ratio"])
-                ax.plot([p["ratio"] for p in pts], [p["exploitation_gap"] for p in pts], marker="o", label=sampler,
-                        lw=2.5 if sampler == SINGLE_MODEL else 1.5)
-            ax.axhline(0.0, color="grey", lw=0.8)
-            if len(ratios) > 1:
-                ax.set_xscale("log")
-            ax.set_xlabel("% of dataset")
-            ax.set_ylabel("in-model minus real-env return")
-            ax.set_title(f"{env}: exploitation gap")
-            ax.legend()
-            name = f"exploitation_gap_{_safe(env)}.png"
-            fig.tight_layout()
-            fig.savefig(out / name, dpi=100)
-            plt.close(fig)
-            files.append(name)
+            files.append(_vs_ratio(plt, out, gaps, lambda r: r["exploitation_gap"], f"{env}: exploitation gap",
+                                   "in-model minus real-env return", f"exploitation_gap_{_safe(env)}.png",
+                                   zero_line=True))
         # Learning curves, one panel per ratio: real (solid) and in-model (dashed) return.
         curves = [c for c in report["curves"] if c["env"] == env and c.get("env_steps")]
         if curves:
@@ -198,11 +200,7 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
                 ax.set_xlabel("env steps (in the world models)")
                 ax.set_ylabel("return")
             axes[0][0].legend(fontsize=7)
-            name = f"learning_curves_{_safe(env)}.png"
-            fig.tight_layout()
-            fig.savefig(out / name, dpi=100)
-            plt.close(fig)
-            files.append(name)
+            files.append(_save(plt, fig, out, f"learning_curves_{_safe(env)}.png"))
     return made
 
 
