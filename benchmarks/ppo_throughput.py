@@ -59,7 +59,7 @@ def with_fields(cfg: PPOParams, **fields) -> PPOParams:
 
 def build_chunk(cfg: PPOParams, real_env, updates_per_chunk: int):
     env = GymnaxBatchEnv(real_env, cfg.num_envs)
-    init, update = make_ppo(cfg, env, make_network(cfg, real_env.action_spec, recurrent=True))
+    init, update = make_ppo(cfg, env, make_network(cfg, real_env, recurrent=True))
     return jax.jit(init), jax.jit(make_chunk(update, updates_per_chunk))
 
 

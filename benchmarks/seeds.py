@@ -70,7 +70,7 @@ def main() -> None:
     cfg = RecurrentPPOParams()
     real_env = make_env(GymnaxEnvParams(env_id="CartPole-v1"))
     env = ensemble_env(real_env, 10, cfg.num_envs)
-    init, update = make_ppo(cfg, env, make_network(cfg, env.action_spec, recurrent=True))
+    init, update = make_ppo(cfg, env, make_network(cfg, env, recurrent=True))
     chunk = make_chunk(update, args.updates)
     keys = jax.random.split(jax.random.PRNGKey(0), args.seeds)
     steps = args.updates * cfg.num_envs * cfg.num_steps

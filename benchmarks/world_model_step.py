@@ -42,7 +42,7 @@ def synthetic_env(members: int) -> WorldModelEnv:
 
 def make_rollout(env: EnsembleBatchEnv, steps: int, with_policy: bool):
     cfg = RecurrentPPOParams()
-    network = make_network(cfg, env.action_spec, recurrent=True)
+    network = make_network(cfg, env, recurrent=True)
     n = env.num_envs
     net_params = network.init(jax.random.PRNGKey(2), network.initial_hidden(n),
                               (jnp.zeros((1, n, env.obs_dim)), jnp.zeros((1, n), bool)))

@@ -48,6 +48,11 @@ class PPOParams(Params):
         "Large per-step costs (Pendulum's reach -16) make value gradients swamp the policy's under "
         "one global-norm clip; 0.1 brings them into range.",
     )
+    normalize_obs: bool = Field(
+        False, description="Scale every observation dimension with finite bounds in the env's observation "
+        "space to [-1, 1] before the network (unbounded ones pass unchanged). MountainCar needs it: its "
+        "velocity spans ±0.07, and unscaled PPO never reaches the flag.",
+    )
     activation: Literal["tanh", "relu"] = Field("tanh", description="Activation of the dense layers.")
     hidden_size: int = Field(128, ge=1, description="Width of the dense layers (and the GRU).")
     log_chunks: int = Field(

@@ -1,6 +1,9 @@
 # The classic-control study, Acrobot-v1. Table 7's Acrobot column: lr 5e-4, 16 envs,
 # entropy 0.01, γ 0.99 — here with 32 envs per agent and lr 1e-3 (as our CartPole agent),
-# because the GRU's backprop-through-time dominates on a CPU and wants wider batches.
+# because the GRU's backprop-through-time dominates on a CPU and wants wider batches —
+# and rewards ×0.1: with -1 per step over 500-step episodes the value targets reach -100,
+# and the value gradient through the shared GRU swamped the policy's (measured on the real
+# env, 300k steps: -495 unscaled, -81 with reward_scale 0.1, learned by 60k steps).
 name: study-acrobot
 seed: 0
 
@@ -31,6 +34,7 @@ agent:
   params:
     total_timesteps: 150000
     log_chunks: 10
+    reward_scale: 0.1
 
 evaluate:
   plugin: real_env

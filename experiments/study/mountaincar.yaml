@@ -1,7 +1,11 @@
-# The classic-control study, MountainCar-v0. The curation PPO never reaches the flag on
-# this budget (tried: 250k–2M steps, 16–64 envs, entropy 0.01–0.05, γ 0.999): the dataset
-# holds no successful episode, so no world model can show the agent the goal. Kept in the
-# study to record that, at a small agent budget.
+# The classic-control study, MountainCar-v0. Only reaching the flag ends an episode
+# early, and the car's velocity spans ±0.07 next to a position span of 1.8: with raw
+# observations the curation PPO never reached the flag (tried 250k–5M steps, 16–64 envs,
+# entropy 0–0.05, γ 0.999). `normalize_obs` scales both to [-1, 1] by the observation
+# space's bounds; then the behaviour PPO reaches the flag by ~600k–900k real steps (the
+# checkpoints span -200 to ~-110), and the POWER agent learns in the models by ~400k steps
+# (rewards ×0.1 as for Acrobot, lr 2e-3: on the real env it learned by ~450k steps against
+# ~700k at lr 1e-3).
 name: study-mountaincar
 seed: 0
 
@@ -15,6 +19,9 @@ dataset:
   params:
     transitions: 100000        # Table 1: 1.03e5
     checkpoints: 10
+    ppo:
+      total_timesteps: 1500000
+      normalize_obs: true
 
 world_model:
   plugin: mlp
@@ -30,8 +37,11 @@ sampler:
 agent:
   plugin: ppo_rnn
   params:
-    total_timesteps: 50000
-    log_chunks: 5
+    total_timesteps: 600000
+    log_chunks: 10
+    lr: 0.002
+    reward_scale: 0.1
+    normalize_obs: true
 
 evaluate:
   plugin: real_env

@@ -47,7 +47,7 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     env = ctx.env
     k_ppo, k_collect, k_eval, k_shuffle = jax.random.split(ctx.key, 4)
     ppo_cfg = params.ppo
-    network = make_network(ppo_cfg, env.action_spec, recurrent=False)
+    network = make_network(ppo_cfg, env, recurrent=False)
 
     # Checkpoint 0 is the random initial policy (the PPO's own init, same key); the rest are
     # taken at the ends of equal chunks of training.

@@ -10,7 +10,7 @@ import gymnax
 import jax
 
 from powerkit.config import GymnaxEnvParams
-from powerkit.envs.spaces import ActionSpec
+from powerkit.envs.spaces import ActionSpec, ObsScale
 from powerkit.envs.termination import TerminationFn, termination_fn_for
 from powerkit.errors import PowerkitError
 
@@ -24,6 +24,7 @@ class RealEnv:
     env_params: Any
     obs_dim: int
     action_spec: ActionSpec
+    obs_scale: ObsScale
     max_steps: int
     termination_fn: TerminationFn | None
 
@@ -56,6 +57,7 @@ def make_env(params: GymnaxEnvParams) -> RealEnv:
         env_params=env_params,
         obs_dim=int(obs_shape[0]),
         action_spec=ActionSpec.from_gymnax(env.action_space(env_params)),
+        obs_scale=ObsScale.from_gymnax(env.observation_space(env_params)),
         max_steps=int(env_params.max_steps_in_episode),
         termination_fn=termination_fn_for(params.env_id),
     )

@@ -85,3 +85,30 @@ class ActionSpec:
     @classmethod
     def from_json(cls, d: dict) -> "ActionSpec":
         return cls(bool(d["discrete"]), int(d["size"]), tuple(d.get("low", ())), tuple(d.get("high", ())))
+
+
+@dataclass(frozen=True)
+class ObsScale:
+    """An affine map of observations to [-1, 1] from the observation space's finite bounds.
+
+    Dimensions without finite bounds (CartPole's velocities) pass unchanged. The map is a
+    property of the env, not learned: real and world-model envs share one observation
+    space, so an agent trained in the models sees the real env's observations alike.
+    """
+
+    offset: tuple[float, ...]
+    scale: tuple[float, ...]
+
+    @classmethod
+    def from_gymnax(cls, space) -> "ObsScale":
+        shape = tuple(space.shape)
+        low = np.broadcast_to(np.asarray(space.low, np.float64), shape).reshape(-1)
+        high = np.broadcast_to(np.asarray(space.high, np.float64), shape).reshape(-1)
+        # float32's max stands in for "unbounded" in gymnax spaces (CartPole).
+        bounded = np.isfinite(low) & np.isfinite(high) & (high - low > 0) & (np.maximum(-low, high) < 1e30)
+        offset = np.where(bounded, (low + high) / 2, 0.0)
+        scale = np.where(bounded, 2.0 / np.where(bounded, high - low, 1.0), 1.0)
+        return cls(tuple(map(float, offset)), tuple(map(float, scale)))
+
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return (obs - jnp.asarray(self.offset, obs.dtype)) * jnp.asarray(self.scale, obs.dtype)

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from powerkit.agents.ppo.batch_env import RolloutSummary
+from powerkit.envs.spaces import ObsScale
 from powerkit.envs.termination import TerminationFn
 from powerkit.errors import PowerkitError
 from powerkit.samplers.base import LevelScores, Sampler
@@ -133,6 +134,7 @@ class EnsembleBatchEnv:
         self.num_envs = num_envs
         self.obs_dim = env.spec.obs_dim
         self.action_spec = env.spec.action
+        self.obs_scale = ObsScale.from_gymnax(env.observation_space())
         self.num_levels = env.num_members
         if routing not in ("grouped", "gather"):
             raise PowerkitError(f"world_model.ensemble.routing: unknown routing {routing!r} (grouped, gather)")

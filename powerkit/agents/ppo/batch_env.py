@@ -13,7 +13,7 @@ from typing import Any, NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 
-from powerkit.envs.spaces import ActionSpec
+from powerkit.envs.spaces import ActionSpec, ObsScale
 
 
 class RolloutSummary(NamedTuple):
@@ -31,6 +31,7 @@ class BatchEnv(Protocol):
     num_envs: int
     obs_dim: int
     action_spec: ActionSpec
+    obs_scale: ObsScale  # from the observation space, for PPOParams.normalize_obs
 
     def reset(self, key: jax.Array) -> tuple[jax.Array, Any]:
         """Observations ``[N, obs_dim]`` and the batched state."""
@@ -50,6 +51,7 @@ class GymnaxBatchEnv:
         self.num_envs = num_envs
         self.obs_dim = real_env.obs_dim
         self.action_spec = real_env.action_spec
+        self.obs_scale = real_env.obs_scale
 
     def reset(self, key):
         keys = jax.random.split(key, self.num_envs)

@@ -21,7 +21,7 @@ def load_agent_params(path: Path, params, env, recurrent: bool = True, seeds: in
     """An agent checkpoint alone (e.g. one selected by early stopping), without its history.
 
     ``seeds > 1``: the checkpoint holds that many agents stacked along a leading axis."""
-    network = make_network(params, env.action_spec, recurrent)
+    network = make_network(params, env, recurrent)
     hidden = network.initial_hidden(1)
 
     def init(key):

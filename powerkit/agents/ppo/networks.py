@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax.linen.initializers import constant, orthogonal
 
-from powerkit.envs.spaces import ActionSpec
+from powerkit.envs.spaces import ActionSpec, ObsScale
 
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu}
 
@@ -49,10 +49,12 @@ class RecurrentActorCritic(nn.Module):
     action: ActionSpec
     hidden_size: int = 128
     activation: str = "tanh"
+    obs_scale: ObsScale | None = None  # applied to observations first (PPOParams.normalize_obs)
 
     @nn.compact
     def __call__(self, hidden, inputs):
         obs, resets = inputs  # [T, B, D], [T, B]
+        obs = obs if self.obs_scale is None else self.obs_scale(obs)
         act = ACTIVATIONS[self.activation]
         x = act(_dense(self.hidden_size)(obs))
         hidden, x = ScannedGRU(self.hidden_size)(hidden, (x, resets))
@@ -68,10 +70,12 @@ class FeedForwardActorCritic(nn.Module):
     action: ActionSpec
     hidden_size: int = 64
     activation: str = "tanh"
+    obs_scale: ObsScale | None = None
 
     @nn.compact
     def __call__(self, hidden, inputs):
         obs, _ = inputs
+        obs = obs if self.obs_scale is None else self.obs_scale(obs)
         act = ACTIVATIONS[self.activation]
         pi = act(_dense(self.hidden_size)(obs))
         pi = act(_dense(self.hidden_size)(pi))

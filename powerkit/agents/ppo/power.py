@@ -10,7 +10,7 @@ def train_power_agent(params: RecurrentPPOParams, ctx, env) -> PPOResult:
     """Train ``ctx.seeds`` agents (vmapped) on ``env``, an ``EnsembleBatchEnv`` with
     ``params.num_envs`` envs per agent."""
     progress = ctx.progress_callback("agent", plan_ppo(params).num_chunks)
-    network = make_network(params, env.action_spec, recurrent=True)
+    network = make_network(params, env, recurrent=True)
 
     def on_chunk(i, plan, summary, state) -> bool:
         # The framework's monitor (real-env curve, hold-out early stopping) sees the params

@@ -78,9 +78,12 @@ def plan_ppo(cfg: PPOParams) -> PPOPlan:
     return PPOPlan(steps_per_update, updates_per_chunk, num_chunks)
 
 
-def make_network(cfg: PPOParams, action: ActionSpec, recurrent: bool):
+def make_network(cfg: PPOParams, env, recurrent: bool):
+    """The actor-critic for ``env`` (anything with an ``action_spec`` and an ``obs_scale``:
+    a real env, a ``BatchEnv``)."""
     cls = RecurrentActorCritic if recurrent else FeedForwardActorCritic
-    return cls(action=action, hidden_size=cfg.hidden_size, activation=cfg.activation)
+    return cls(action=env.action_spec, hidden_size=cfg.hidden_size, activation=cfg.activation,
+               obs_scale=env.obs_scale if cfg.normalize_obs else None)
 
 
 def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable]:
@@ -286,7 +289,7 @@ def train_ppo(
     by chunk, so ``on_chunk`` sees the same stacked state either way.
     """
     plan = plan_ppo(cfg)
-    network = make_network(cfg, env.action_spec, recurrent)
+    network = make_network(cfg, env, recurrent)
     init, update = make_ppo(cfg, env, network)
     chunk = make_chunk(update, plan.updates_per_chunk)
     keys = jax.random.split(key, seeds) if seeds > 1 else key
