@@ -45,8 +45,9 @@ class PPOParams(Params):
     max_grad_norm: float = Field(0.5, gt=0, description="Global gradient-norm clip.")
     reward_scale: float = Field(
         1.0, gt=0, description="Rewards are multiplied by this for learning (returns are logged unscaled). "
-        "Large per-step costs (Pendulum's reach -16) make value gradients swamp the policy's under "
-        "one global-norm clip; 0.1 brings them into range.",
+        "Large returns (Pendulum's per-step costs reach -16; Acrobot's -1 per step runs for up to 500 "
+        "steps) make value gradients swamp the policy's under one global-norm clip; 0.1 brings them "
+        "into range.",
     )
     normalize_obs: bool = Field(
         False, description="Scale every observation dimension with finite bounds in the env's observation "

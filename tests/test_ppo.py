@@ -61,3 +61,17 @@ def test_seeds_vmapped_and_looped_train_the_same_independent_agents(cartpole_env
     assert leaf.shape[0] == 2 and not np.allclose(leaf[0], leaf[1])
     assert jax.tree.leaves(vmapped.seed_params(1))[0].shape == leaf.shape[1:]
     assert len(vmapped.history[-1]["episode_return_mean_per_seed"]) == 2
+
+
+def test_normalize_obs_lets_ppo_reach_the_mountain_car_flag():
+    # MountainCar's velocity spans ±0.07: unscaled, this PPO stays at -200 (never reaches
+    # the flag) however long it trains; with the observation space's bounds it learns.
+    from powerkit.config import GymnaxEnvParams
+    from powerkit.envs.gymnax_env import make_env
+
+    env = make_env(GymnaxEnvParams(env_id="MountainCar-v0"))
+    cfg = CurationPPOParams(total_timesteps=1_200_000, normalize_obs=True).model_copy(update={"log_chunks": 4})
+    res = train_ppo(cfg, GymnaxBatchEnv(env, cfg.num_envs), jax.random.PRNGKey(0), recurrent=False)
+    returns = [h["episode_return_mean"] for h in res.history]
+    # Seeds 0-2 measured -117 to -140 here; unscaled, seed 0 stays at -200 throughout.
+    assert returns[-1] > -170, returns  # every episode that times out scores -200
