@@ -73,5 +73,5 @@ def test_normalize_obs_lets_ppo_reach_the_mountain_car_flag():
     cfg = CurationPPOParams(total_timesteps=1_200_000, normalize_obs=True).model_copy(update={"log_chunks": 4})
     res = train_ppo(cfg, GymnaxBatchEnv(env, cfg.num_envs), jax.random.PRNGKey(0), recurrent=False)
     returns = [h["episode_return_mean"] for h in res.history]
-    # Seeds 0-2 measured -117 to -140 here; unscaled, seed 0 stays at -200 throughout.
+    # Measured: -117 after 1.2M steps (seeds 1 and 2 pass too); unscaled, -200 throughout.
     assert returns[-1] > -170, returns  # every episode that times out scores -200
