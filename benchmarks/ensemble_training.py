@@ -47,6 +47,23 @@ def matmul_gflops(n: int, repeats: int) -> float:
     return 2 * n**3 / t / 1e9
 
 
+def layer_matmul_gflops(members: int, rows: int, width: int, repeats: int) -> float:
+    """The rate of the model's own widest matmul shape, batched over members as in training
+    ([M, rows, width] @ [M, width, width]), ten chained in one program so dispatch is amortised."""
+    kx, kw = jax.random.split(jax.random.key(321))
+    x = jax.random.normal(kx, (members, rows, width), jnp.float32)
+    w = jax.random.normal(kw, (members, width, width), jnp.float32) / width**0.5
+
+    @jax.jit
+    def chain(x, w):
+        for _ in range(10):
+            x = jnp.einsum("mbi,mio->mbo", x, w)
+        return x
+
+    t, _ = median_time(lambda: chain(x, w), repeats)
+    return 10 * 2 * members * rows * width * width / t / 1e9
+
+
 def epoch_flops(spec: MLPSpec, rows_used: int, members: int) -> float:
     """2*in*out per layer and row forward, x3 for forward+backward, x rows used, x members."""
     per_row = sum(2 * i * o for i, o in zip(spec.sizes[:-1], spec.sizes[1:]))
@@ -114,9 +131,11 @@ def main() -> None:
 
         flops = epoch_flops(spec, rows_used, m)
         gflops = flops / vmapped_s / 1e9
+        layer_rate = layer_matmul_gflops(m, batch_size, max(spec.hidden_sizes), repeats=max(repeats, 5))
         results.append({
             "members": m, "vmapped_s": vmapped_s, "loop_s": loop_s, "speedup": loop_s / vmapped_s,
             "gflops": gflops, "fraction_of_matmul": gflops / mm_rate,
+            "layer_matmul_gflops": layer_rate, "fraction_of_layer_matmul": gflops / layer_rate,
             "loop_gflops": flops / loop_s / 1e9, "gflop_per_epoch": flops / 1e9,
         })
         print(f"  M={m}: vmapped {vmapped_s:.3f}s, loop {loop_s:.3f}s", flush=True)
@@ -124,11 +143,13 @@ def main() -> None:
     print_table(
         f"World-model ensemble training, s/epoch (rows {rows}, batch {batch_size}, model {list(spec.sizes)})",
         ["members", "GFLOP/epoch", "vmapped s/epoch", "loop s/epoch", "loop/vmapped",
-         "vmapped GFLOP/s", "of matmul rate"],
+         "vmapped GFLOP/s", "of matmul rate", "layer-shape matmul GFLOP/s", "of layer-shape rate"],
         [[str(r["members"]), f"{r['gflop_per_epoch']:.1f}", f"{r['vmapped_s']:.3f}", f"{r['loop_s']:.3f}",
-          f"{r['speedup']:.2f}x", f"{r['gflops']:.1f}", f"{r['fraction_of_matmul']:.0%}"] for r in results],
+          f"{r['speedup']:.2f}x", f"{r['gflops']:.1f}", f"{r['fraction_of_matmul']:.0%}",
+          f"{r['layer_matmul_gflops']:.1f}", f"{r['fraction_of_layer_matmul']:.0%}"] for r in results],
     )
-    print(f"matmul reference: float32 {n_mm}x{n_mm} at {mm_rate:.1f} GFLOP/s")
+    print(f"matmul reference: float32 {n_mm}x{n_mm} at {mm_rate:.1f} GFLOP/s; layer-shape reference: "
+          f"[M, {batch_size}, {max(spec.hidden_sizes)}] @ [M, {max(spec.hidden_sizes)}, {max(spec.hidden_sizes)}]")
 
     summary = {
         "benchmark": "ensemble_training", "quick": args.quick, "platform": jax.devices()[0].platform,

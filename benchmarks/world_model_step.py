@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from common import emit_summary
 from powerkit.agents.ppo.train import make_network
 from powerkit.config import DRParams, DRStepParams, MLPWorldModelParams, RecurrentPPOParams, WMSamplerParams
+from powerkit.envs.spaces import ActionSpec
 from powerkit.envs.termination import cartpole_terminated
 from powerkit.samplers.dr import make_dr, make_dr_step
 from powerkit.samplers.wm import make_wm
@@ -30,7 +31,8 @@ from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, Normalizer, init_l
 
 
 def synthetic_env(members: int) -> WorldModelEnv:
-    spec = MLPSpec(4, 2, tuple(MLPWorldModelParams().hidden_sizes), MLPWorldModelParams().activation)
+    spec = MLPSpec(4, ActionSpec(discrete=True, size=2), tuple(MLPWorldModelParams().hidden_sizes),
+                   MLPWorldModelParams().activation)
     # Small predicted changes keep episodes long, as a trained CartPole model's do.
     params = EnsembleParams(
         init_layers(spec, jax.random.split(jax.random.PRNGKey(0), members)),

@@ -134,11 +134,17 @@ class EnsembleBatchEnv:
         self.num_envs = num_envs
         self.obs_dim = env.spec.obs_dim
         self.action_spec = env.spec.action
-        self.obs_scale = ObsScale.from_gymnax(env.observation_space())
         self.num_levels = env.num_members
         if routing not in ("grouped", "gather"):
             raise PowerkitError(f"world_model.ensemble.routing: unknown routing {routing!r} (grouped, gather)")
         self.capacity = group_capacity(num_envs, self.num_levels) if routing == "grouped" else None
+
+    @property
+    def obs_scale(self) -> ObsScale:
+        space = self.env.observation_space()
+        if space is None:
+            raise PowerkitError("agent.params.normalize_obs: this world-model env has no observation space to scale by")
+        return ObsScale.from_gymnax(space)
 
     def _sample_for(self, sampler_state, keys, needs_new, current):
         """Ask the sampler for a level for each env that starts an episode, one after another."""
