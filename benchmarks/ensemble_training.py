@@ -78,6 +78,8 @@ def main() -> None:
     ap.add_argument("--members", type=int, nargs="+", default=None, help="ensemble sizes (default 1 5 10 25; quick 1 5)")
     ap.add_argument("--repeats", type=int, default=None, help="timed repeats per measurement (default 3; quick 2)")
     ap.add_argument("--matmul-n", type=int, default=None, help="matmul size (default 2048; quick 512)")
+    ap.add_argument("--hidden-sizes", type=int, nargs="+", default=None,
+                    help="hidden layer widths (default: MLPWorldModelParams().hidden_sizes, the CartPole default)")
     args = ap.parse_args()
 
     rows = args.rows or (4096 if args.quick else 90_000)
@@ -86,7 +88,8 @@ def main() -> None:
     n_mm = args.matmul_n or (512 if args.quick else 2048)
 
     cfg = MLPWorldModelParams()
-    spec = MLPSpec(obs_dim=4, action=ActionSpec(discrete=True, size=2), hidden_sizes=tuple(cfg.hidden_sizes), activation=cfg.activation)
+    hidden = tuple(args.hidden_sizes or cfg.hidden_sizes)
+    spec = MLPSpec(obs_dim=4, action=ActionSpec(discrete=True, size=2), hidden_sizes=hidden, activation=cfg.activation)
     batch_size = cfg.batch_size
     n_batches = rows // batch_size
     rows_used = n_batches * batch_size
