@@ -91,6 +91,7 @@ def main() -> None:
     hidden = tuple(args.hidden_sizes or cfg.hidden_sizes)
     spec = MLPSpec(obs_dim=4, action=ActionSpec(discrete=True, size=2), hidden_sizes=hidden, activation=cfg.activation)
     batch_size = cfg.batch_size
+    width = max(spec.hidden_sizes)  # the layer shape whose matmul rate bounds training's
     n_batches = rows // batch_size
     rows_used = n_batches * batch_size
 
@@ -134,7 +135,7 @@ def main() -> None:
 
         flops = epoch_flops(spec, rows_used, m)
         gflops = flops / vmapped_s / 1e9
-        layer_rate = layer_matmul_gflops(m, batch_size, max(spec.hidden_sizes), repeats=max(repeats, 5))
+        layer_rate = layer_matmul_gflops(m, batch_size, width, repeats=max(repeats, 5))
         results.append({
             "members": m, "vmapped_s": vmapped_s, "loop_s": loop_s, "speedup": loop_s / vmapped_s,
             "gflops": gflops, "fraction_of_matmul": gflops / mm_rate,
@@ -152,7 +153,7 @@ def main() -> None:
           f"{r['layer_matmul_gflops']:.1f}", f"{r['fraction_of_layer_matmul']:.0%}"] for r in results],
     )
     print(f"matmul reference: float32 {n_mm}x{n_mm} at {mm_rate:.1f} GFLOP/s; layer-shape reference: "
-          f"[M, {batch_size}, {max(spec.hidden_sizes)}] @ [M, {max(spec.hidden_sizes)}, {max(spec.hidden_sizes)}]")
+          f"[M, {batch_size}, {width}] @ [M, {width}, {width}]")
 
     summary = {
         "benchmark": "ensemble_training", "quick": args.quick, "platform": jax.devices()[0].platform,

@@ -16,6 +16,13 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def _flat_bounds(space, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """A gymnax Box's low and high, broadcast to its shape and flattened (float64)."""
+    low = np.broadcast_to(np.asarray(space.low, np.float64), shape).reshape(-1)
+    high = np.broadcast_to(np.asarray(space.high, np.float64), shape).reshape(-1)
+    return low, high
+
+
 @dataclass(frozen=True)
 class ActionSpec:
     """Hashable (it closes over jitted functions and sits in flax module attributes)."""
@@ -29,11 +36,8 @@ class ActionSpec:
     def from_gymnax(cls, space) -> "ActionSpec":
         if hasattr(space, "n"):
             return cls(discrete=True, size=int(space.n))
-        shape = tuple(space.shape) or (1,)
-        size = int(np.prod(shape))
-        low = np.broadcast_to(np.asarray(space.low, np.float64), shape).reshape(-1)
-        high = np.broadcast_to(np.asarray(space.high, np.float64), shape).reshape(-1)
-        return cls(discrete=False, size=size, low=tuple(map(float, low)), high=tuple(map(float, high)))
+        low, high = _flat_bounds(space, tuple(space.shape) or (1,))
+        return cls(discrete=False, size=low.size, low=tuple(map(float, low)), high=tuple(map(float, high)))
 
     @property
     def head_size(self) -> int:
@@ -101,13 +105,11 @@ class ObsScale:
 
     @classmethod
     def from_gymnax(cls, space) -> "ObsScale":
-        shape = tuple(space.shape)
-        low = np.broadcast_to(np.asarray(space.low, np.float64), shape).reshape(-1)
-        high = np.broadcast_to(np.asarray(space.high, np.float64), shape).reshape(-1)
-        # float32's max stands in for "unbounded" in gymnax spaces (CartPole).
-        bounded = np.isfinite(low) & np.isfinite(high) & (high - low > 0) & (np.maximum(-low, high) < 1e30)
+        low, high = _flat_bounds(space, tuple(space.shape))
+        # float32's max stands in for "unbounded" in gymnax spaces (CartPole); inf and NaN fail too.
+        bounded = (high > low) & (np.maximum(np.abs(low), np.abs(high)) < 1e30)
         offset = np.where(bounded, (low + high) / 2, 0.0)
-        scale = np.where(bounded, 2.0 / np.where(bounded, high - low, 1.0), 1.0)
+        scale = 2.0 / np.where(bounded, high - low, 2.0)
         return cls(tuple(map(float, offset)), tuple(map(float, scale)))
 
     def __call__(self, obs: jax.Array) -> jax.Array:

@@ -7,8 +7,8 @@ from powerkit.config import RecurrentPPOParams
 
 
 def train_power_agent(params: RecurrentPPOParams, ctx, env) -> PPOResult:
-    """Train ``ctx.seeds`` agents (vmapped) on ``env``, an ``EnsembleBatchEnv`` with
-    ``params.num_envs`` envs per agent."""
+    """Train ``ctx.seeds`` agents on ``env``, an ``EnsembleBatchEnv`` with ``params.num_envs``
+    envs per agent: vmapped, or one after another when ``ctx.vmap_seeds`` is off."""
     progress = ctx.progress_callback("agent", plan_ppo(params).num_chunks)
     network = make_network(params, env, recurrent=True)
 

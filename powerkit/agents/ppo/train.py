@@ -20,7 +20,6 @@ import optax
 from powerkit.agents.ppo.batch_env import BatchEnv, RolloutSummary
 from powerkit.agents.ppo.networks import FeedForwardActorCritic, RecurrentActorCritic
 from powerkit.config import PPOParams
-from powerkit.envs.spaces import ActionSpec
 from powerkit.errors import PowerkitError
 
 
