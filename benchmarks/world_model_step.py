@@ -100,7 +100,10 @@ def main() -> None:
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--members", type=int, default=10)
     ap.add_argument("--envs", type=int, nargs="+", default=None, help="default: 32 (our PPO default) and 256")
+    ap.add_argument("--no-gather", action="store_true",
+                    help="skip the gather reference (it copies every env's weights: minutes per case at N >= 1024)")
     args = ap.parse_args()
+    cases = [c for c in CASES if not (args.no_gather and c[2] == "gather")]
     envs = args.envs or ([32] if args.quick else [32, 256])
     steps, repeats = (64, 2) if args.quick else (500, 7)
     wm_env = synthetic_env(args.members)
@@ -109,10 +112,10 @@ def main() -> None:
           f"{steps} steps per rollout, median of {repeats} interleaved repeats")
     for n in envs:
         for with_policy in (True, False):
-            envs_ = [EnsembleBatchEnv(wm_env, make_sampler(), n, routing=routing) for _, make_sampler, routing in CASES]
+            envs_ = [EnsembleBatchEnv(wm_env, make_sampler(), n, routing=routing) for _, make_sampler, routing in cases]
             seconds = interleaved_medians([make_rollout(e, steps, with_policy) for e in envs_], repeats)
             base = steps * n / seconds[0]
-            for (name, _, routing), env, secs in zip(CASES, envs_, seconds):
+            for (name, _, routing), env, secs in zip(cases, envs_, seconds):
                 sps = steps * n / secs
                 row = {"envs": n, "policy": with_policy, "case": name, "routing": routing,
                        "capacity": env.capacity, "env_steps_per_s": sps, "ratio_to_one_member": sps / base}
