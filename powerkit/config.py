@@ -163,8 +163,8 @@ class DRStepParams(Params):
     """A uniformly random member at every step of an episode (paper's DR-Step)."""
 
     stratified: bool = Field(
-        False, description="Assign envs to members by a random permutation each step (N/M envs per "
-        "member) instead of independently: each env's member is still uniform, and the batch is balanced.",
+        False, description="Assign envs to members by a random permutation each step (⌊N/M⌋ or ⌈N/M⌉ envs "
+        "per member) instead of independently: each env's member is still uniform, and the batch is balanced.",
     )
 
 

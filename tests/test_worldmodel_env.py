@@ -117,6 +117,13 @@ def test_stratified_dr_step_balances_members_each_step():
     from powerkit.worldmodels.env import step_levels
 
     sampler = make_dr_step(DRStepParams(stratified=True))
-    state = sampler.init(jax.random.PRNGKey(0), 4)
-    levels = step_levels(sampler, state, jax.random.PRNGKey(1), jnp.zeros(10, jnp.int32))
-    assert np.bincount(np.asarray(levels), minlength=4).max() <= 3  # ceil(10 / 4)
+    for n, m in [(10, 4), (7, 5), (3, 5)]:  # N not a multiple of M, and N < M
+        state = sampler.init(jax.random.PRNGKey(0), m)
+        draw = jax.jit(jax.vmap(lambda k: step_levels(sampler, state, k, jnp.zeros(n, jnp.int32))))
+        levels = np.asarray(draw(jax.random.split(jax.random.PRNGKey(1), 4000)))  # [steps, N]
+        counts = np.stack([np.bincount(row, minlength=m) for row in levels])
+        assert counts.min() >= n // m and counts.max() <= -(-n // m)  # balanced every step
+        # ...and still uniform per env: each env visits every member 1/M of the time
+        # (4000 draws: standard error ~0.007; a fixed remainder gave env 0 [.35 .32 .34 0 0] at N=3).
+        per_env = np.stack([np.bincount(levels[:, e], minlength=m) / len(levels) for e in range(n)])
+        np.testing.assert_allclose(per_env, 1 / m, atol=0.035)

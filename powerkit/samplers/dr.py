@@ -25,9 +25,15 @@ def _uniform_step(state, key, level):
 
 
 def _stratified_levels(state, key, levels):
-    """Each step a random permutation of envs over members: every member gets N/M of them."""
+    """Each step a random permutation of envs over members: every member gets ⌊N/M⌋ or ⌈N/M⌉.
+
+    The ``N mod M`` members that get one env more start at a random offset, so each env's
+    member stays uniform when ``N`` is not a multiple of ``M`` (and with ``N < M`` every
+    member is still used)."""
     m, n = state.probs.shape[0], levels.shape[0]
-    return jax.random.permutation(key, jnp.arange(n) % m)
+    k_offset, k_perm = jax.random.split(key)
+    offset = jax.random.randint(k_offset, (), 0, m)
+    return jax.random.permutation(k_perm, (jnp.arange(n) + offset) % m)
 
 
 def make_dr_step(params: DRStepParams) -> Sampler:
