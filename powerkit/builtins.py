@@ -48,7 +48,7 @@ def powerkit_register(registry) -> None:
     for name, description in [
         ("l1_value_loss", "Mean |GAE advantage| over the steps in a level."),
         ("positive_value_loss", "Mean max(GAE advantage, 0) over the steps in a level (eq. 5)."),
-        ("max_mc", "Best return-to-go seen in a level minus V(s_t), averaged over its steps."),
+        ("max_mc", "Robust PLR's MaxMC: the best episode return finished in a level so far minus V(s_t), averaged over its steps (a level with no finished episode yet: its best return-to-go this rollout)."),
     ]:
         registry.add("score", name, params=config.ScoreParams,
                      factory=f"powerkit.samplers.scores:make_{name}", description=description)

@@ -278,3 +278,88 @@ def test_eq5_positive_value_loss_single_full_episode():
     out = level_scores_fn("positive_value_loss", 2)(to_summary(r))
     np.testing.assert_array_equal(np.asarray(out.count), [0, T])
     close(out.score, [0.0, expected])
+
+
+# --- MaxMC: the best finished episode return per level, kept across rollouts ---------------
+
+
+def maxmc_env(num_levels: int):
+    env = EnsembleBatchEnv.__new__(EnsembleBatchEnv)
+    env.sampler = make_plr(PLRParams(score="max_mc"))
+    env.num_levels = num_levels
+    return env
+
+
+def test_max_mc_uses_best_episode_return_across_rollouts():
+    from powerkit.worldmodels.env import EnsembleEnvState
+
+    env = maxmc_env(2)
+    on_rollout = jax.jit(env.on_rollout)
+    state = EnsembleEnvState(None, env.sampler.init(jax.random.PRNGKey(0), 2), None, jnp.full(2, -jnp.inf))
+
+    def summary(value, done, episode_return, level):
+        value = np.asarray(value, np.float32)[:, None]
+        done = np.asarray(done, bool)[:, None]
+        r = rollout_dict(np.asarray(level, np.int32)[:, None], done, -np.ones_like(value), value, np.array([0.0]))
+        return to_summary(r)._replace(episode_return=jnp.asarray(np.asarray(episode_return, np.float32)[:, None]))
+
+    # Rollout 1: a 3-step episode in level 0, rewards −1 (return −3), V = [−2.5, −1.8, −0.9]:
+    # MaxMC = mean(−3 − V) = −3 + 1.7333 = −1.26667 (Robust PLR's score; the old per-rollout
+    # return-to-go rule gave +0.733 here). Level 1 unvisited.
+    state, _ = on_rollout(state, summary([-2.5, -1.8, -0.9], [0, 0, 1], [0, 0, -3.0], [0, 0, 0]))
+    close(state.best_return[0], -3.0)
+    assert np.isneginf(float(state.best_return[1]))
+    close(state.sampler.scores[0], -3.0 + (2.5 + 1.8 + 0.9) / 3)
+    # Rollout 2: a worse episode (return −5) in level 0 keeps the best at −3: mean(−3 − (−1)) = −2.
+    # Level 1 (t=3 only) finishes no episode: it is scored from its best return-to-go this
+    # rollout, −1 + 0.99·0 (bootstrapped from the last value 0) = −1, minus V = −1 -> 0.
+    state, _ = on_rollout(state, summary([-1, -1, -1, -1], [0, 0, 1, 0], [0, 0, -5.0, 0], [0, 0, 0, 1]))
+    close(state.best_return, [-3.0, -np.inf])
+    close(state.sampler.scores, [-2.0, 0.0])
+
+
+# --- the advantages and returns scores see: cut where an env changes level -----------------
+
+
+def np_level_cut(reward, value, done, level, last_value, gamma=GAMMA, lam=LAM):
+    """GAE and returns-to-go whose recursion also stops where the next step is in another
+    level (bootstrapping from V there), as the per-level scores need."""
+    T, N = reward.shape
+    adv, ret = np.zeros((T, N)), np.zeros((T, N))
+    for n in range(N):
+        next_adv, next_value, next_ret = 0.0, last_value[n], last_value[n]
+        for t in reversed(range(T)):
+            not_done = 1.0 - float(done[t, n])
+            same = t == T - 1 or level[t + 1, n] == level[t, n]
+            delta = reward[t, n] + gamma * next_value * not_done - value[t, n]
+            next_adv = delta + gamma * lam * not_done * (next_adv if same else 0.0)
+            next_ret = reward[t, n] + gamma * not_done * (next_ret if same else next_value)
+            adv[t, n], ret[t, n] = next_adv, next_ret
+            next_value = value[t, n]
+    return adv, ret
+
+
+def test_scoring_advantages_are_cut_at_level_changes():
+    from powerkit.agents.ppo.train import gae_advantages, returns_to_go, same_level_next
+
+    # By hand: levels [0, 1], rewards [0, 10], V = 0, no done, last value 0. PPO's advantage
+    # at t=0 is γλ·10 = 9.405, all of it earned in level 1; cut at the level change it is 0.
+    level, reward = jnp.array([[0], [1]]), jnp.array([[0.0], [10.0]])
+    zeros, no_done = jnp.zeros((2, 1)), jnp.zeros((2, 1), bool)
+    ppo_adv, _ = gae_advantages(reward, zeros, no_done, jnp.zeros(1), GAMMA, LAM)
+    close(ppo_adv[:, 0], [0.99 * 0.95 * 10, 10.0])
+    cont = same_level_next(level)
+    cut_adv, _ = gae_advantages(reward, zeros, no_done, jnp.zeros(1), GAMMA, LAM, cont)
+    close(cut_adv[:, 0], [0.0, 10.0])
+    close(returns_to_go(reward, zeros, no_done, jnp.zeros(1), GAMMA, cont)[:, 0], [0.0, 10.0])
+
+    # The fixed rollout (env 2 changes level every step) against the numpy reference...
+    args = [jnp.asarray(a, jnp.float32) for a in (REWARD, VALUE)] + [jnp.asarray(DONE), jnp.asarray(LAST_VALUE, jnp.float32)]
+    cont = same_level_next(jnp.asarray(LEVEL))
+    exp_adv, exp_ret = np_level_cut(REWARD, VALUE, DONE, LEVEL, LAST_VALUE)
+    close(gae_advantages(*args, GAMMA, LAM, cont)[0], exp_adv)
+    close(returns_to_go(*args, GAMMA, cont), exp_ret)
+    # ...and where levels change only at episode ends (envs 0 and 1), the cut changes nothing.
+    close(gae_advantages(*args, GAMMA, LAM, cont)[0][:, :2], FIXED["advantage"][:, :2])
+    close(returns_to_go(*args, GAMMA, cont)[:, :2], FIXED["returns"][:, :2])
+    assert not np.allclose(exp_adv[:, 2], FIXED["advantage"][:, 2])  # env 2's did change

@@ -6,7 +6,8 @@ from another level's steps).
 
 - ``l1_value_loss``       |GAE advantage| (PLR, Jiang et al. 2021b)
 - ``positive_value_loss`` max(GAE advantage, 0) — the time-mean of eq. 5 of the paper
-- ``max_mc``              highest return-to-go seen in the level this rollout minus V(s_t)
+- ``max_mc``              the highest episode return achieved in the level so far minus
+                          V(s_t) (Robust PLR's MaxMC, Jiang et al. 2021a)
 """
 
 from __future__ import annotations
@@ -27,10 +28,15 @@ def positive_value_loss(rollout: RolloutSummary, num_levels: int) -> jax.Array:
 
 
 def max_mc(rollout: RolloutSummary, num_levels: int) -> jax.Array:
-    """Robust PLR's MaxMC, from this rollout: per level, the best discounted return-to-go
-    observed there, minus the value estimate at each step spent there."""
+    """Robust PLR's MaxMC: per level, the highest (undiscounted) episode return finished
+    there so far, this and earlier rollouts, minus the value estimate at each step spent
+    there. A level with no finished episode yet is scored from the best discounted
+    return-to-go seen in it this rollout (bootstrapped from V), so it is still scored."""
     levels = rollout.level.ravel()
-    best = jax.ops.segment_max(rollout.returns.ravel(), levels, num_levels)
+    best_this_rollout = jax.ops.segment_max(rollout.returns.ravel(), levels, num_levels)
+    best = best_this_rollout
+    if rollout.best_return is not None:
+        best = jnp.where(jnp.isfinite(rollout.best_return), rollout.best_return, best_this_rollout)
     return best[rollout.level] - rollout.value
 
 

@@ -123,6 +123,7 @@ class EnsembleEnvState(NamedTuple):
     env: WorldModelState  # batched [N]
     sampler: Any
     params: WorldModelEnvParams  # carried, not closed over: weights stay program arguments
+    best_return: jax.Array  # [M] highest episode return finished in each member so far (MaxMC)
 
 
 class EnsembleBatchEnv:
@@ -167,7 +168,7 @@ class EnsembleBatchEnv:
         obs, env_state = jax.vmap(self.env.reset_to_member, (0, 0, None))(
             jax.random.split(k_obs, self.num_envs), levels, params
         )
-        return obs, EnsembleEnvState(env_state, sampler_state, params)
+        return obs, EnsembleEnvState(env_state, sampler_state, params, jnp.full(self.num_levels, -jnp.inf))
 
     def step(self, key, state: EnsembleEnvState, action):
         k_level, k_step, k_sample = jax.random.split(key, 3)
@@ -180,7 +181,7 @@ class EnsembleBatchEnv:
         done = terminated | truncated
         new_member, sampler_state = self._sample_for(state.sampler, jax.random.split(k_sample, n), done, member)
         env_state = env_state._replace(member=new_member)
-        return obs, EnsembleEnvState(env_state, sampler_state, state.params), reward, done, member
+        return obs, state._replace(env=env_state, sampler=sampler_state), reward, done, member
 
     def level_scores(self, rollout: RolloutSummary) -> LevelScores:
         """Per-level mean of the sampler's per-step score over only the steps spent in each level."""
@@ -191,10 +192,14 @@ class EnsembleBatchEnv:
         return LevelScores(total / jnp.maximum(count, 1), count)
 
     def on_rollout(self, state: EnsembleEnvState, rollout: RolloutSummary):
-        scores = self.level_scores(rollout)
+        best_return = state.best_return
+        if rollout.episode_return is not None:
+            ended = jnp.where(rollout.done, rollout.episode_return, -jnp.inf).ravel()
+            best_return = jnp.maximum(best_return, jax.ops.segment_max(ended, rollout.level.ravel(), self.num_levels))
+        scores = self.level_scores(rollout._replace(best_return=best_return))
         sampler_state = self.sampler.update(state.sampler, scores) if self.sampler.uses_scores else state.sampler
         metrics = {
             "sampler/visit_fraction": scores.count / jnp.maximum(scores.count.sum(), 1),
             "sampler/weights": self.sampler.weights(sampler_state),
         }
-        return state._replace(sampler=sampler_state), metrics
+        return state._replace(sampler=sampler_state, best_return=best_return), metrics

@@ -23,8 +23,18 @@ class RolloutSummary(NamedTuple):
     value: jax.Array  # V(s_t)
     reward: jax.Array
     done: jax.Array  # the episode ended with this step
-    advantage: jax.Array  # GAE(γ, λ)
-    returns: jax.Array  # discounted return-to-go within the episode; bootstrapped at the rollout's end
+    # GAE(γ, λ) and the discounted return-to-go, both cut where the episode ends *or the env
+    # changes level* (bootstrapping from V there and at the rollout's end), so a step's
+    # score depends only on steps in its own level.
+    advantage: jax.Array
+    returns: jax.Array
+    # The return of the episode that ended with this step, earlier rollouts' steps included
+    # (0 where no episode ended); in the agent's reward units, like ``value``.
+    episode_return: jax.Array | None = None
+    # ``[num_levels]``: the highest episode return finished in each level so far, this
+    # rollout included (-inf: none yet; an episode counts for the level of its last step).
+    # Filled in by the ensemble env before scoring; None elsewhere.
+    best_return: jax.Array | None = None
 
 
 class BatchEnv(Protocol):

@@ -34,6 +34,46 @@ class Transition(NamedTuple):
     level: jax.Array
 
 
+def gae_advantages(reward, value, done, last_value, gamma: float, lam: float, continues=None):
+    """GAE(γ, λ) advantages and value targets of a ``[T, N]`` rollout.
+
+    ``continues[t] = 0`` also stops the λ-recursion after step ``t`` while keeping its
+    bootstrap: per-level scores cut it where an env changes level, so a level's score holds
+    none of another level's TD errors (without a cut, PPO's own advantages)."""
+    continues = jnp.ones_like(value) if continues is None else continues
+
+    def step(carry, xs):
+        r, v, d, cont = xs
+        adv, next_value = carry
+        not_done = 1.0 - d
+        delta = r + gamma * next_value * not_done - v
+        adv = delta + gamma * lam * not_done * cont * adv
+        return (adv, v), adv
+
+    _, advantages = jax.lax.scan(step, (jnp.zeros_like(last_value), last_value), (reward, value, done, continues),
+                                 reverse=True)
+    return advantages, advantages + value
+
+
+def returns_to_go(reward, value, done, last_value, gamma: float, continues):
+    """Discounted return-to-go within the episode and level of each step; bootstrapped from
+    V where either is cut short (the rollout's end, or ``continues[t] = 0``)."""
+
+    def step(carry, xs):
+        r, v, d, cont = xs
+        ret, next_value = carry
+        ret = r + gamma * (1.0 - d) * jnp.where(cont > 0, ret, next_value)
+        return (ret, v), ret
+
+    return jax.lax.scan(step, (last_value, last_value), (reward, value, done, continues), reverse=True)[1]
+
+
+def same_level_next(level):
+    """``[T, N]`` 1.0 where an env's next step is in the same level (the rollout's last step: 1.0)."""
+    same = level[1:] == level[:-1]
+    return jnp.concatenate([same, jnp.ones_like(same[:1])]).astype(jnp.float32)
+
+
 class PPOState(NamedTuple):
     params: Any
     opt_state: Any
@@ -127,23 +167,8 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         tr = Transition(done, next_done, action, value[0], reward * cfg.reward_scale, log_prob, obs, level)
         return (params, env_state, next_obs, next_done, hidden, ep_ret, key), (tr, finished)
 
-    def gae(traj: Transition, last_value):
-        def step(carry, t):
-            adv, next_value = carry
-            not_done = 1.0 - t.done
-            delta = t.reward + cfg.gamma * next_value * not_done - t.value
-            adv = delta + cfg.gamma * cfg.gae_lambda * not_done * adv
-            return (adv, t.value), adv
-
-        _, advantages = jax.lax.scan(step, (jnp.zeros_like(last_value), last_value), traj, reverse=True)
-        return advantages, advantages + traj.value
-
-    def returns_to_go(traj: Transition, last_value):
-        def step(ret, t):
-            ret = t.reward + cfg.gamma * (1.0 - t.done) * ret
-            return ret, ret
-
-        return jax.lax.scan(step, last_value, traj, reverse=True)[1]
+    def gae(traj: Transition, last_value, continues=None):
+        return gae_advantages(traj.reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda, continues)
 
     def loss_fn(params, init_hidden, traj: Transition, advantages, targets):
         _, pi, value = network.apply(params, init_hidden, (traj.obs, traj.reset))
@@ -195,9 +220,15 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         (params, opt_state, key), losses = jax.lax.scan(
             epoch, (params, state.opt_state, key), None, cfg.update_epochs
         )
+        # Scores see the advantages and returns cut at level changes (equal to PPO's when
+        # levels change only at episode ends, as with dr, wm and PLR).
+        continues = same_level_next(traj.level)
         env_state, level_metrics = env.on_rollout(
-            env_state, RolloutSummary(traj.level, traj.value, traj.reward, traj.done, advantages,
-                                      returns_to_go(traj, last_value[0]))
+            env_state, RolloutSummary(
+                traj.level, traj.value, traj.reward, traj.done, gae(traj, last_value[0], continues)[0],
+                returns_to_go(traj.reward, traj.value, traj.done, last_value[0], cfg.gamma, continues),
+                episode_return=finished * cfg.reward_scale,
+            ),
         )
         n_finished = traj.done.sum()
         metrics = {
