@@ -20,6 +20,7 @@ from powerkit import __version__
 
 DEFAULT_CACHE = Path("runs") / ".cache"
 SUBSAMPLE_KEYS = ("ratio", "subsample_seed")  # dataset params that only pick a subsample
+NOT_THE_DATA_KEYS = ("save_to",)  # dataset params that change where a copy goes, not the data
 STAGE_FILES = {
     "dataset": ("dataset.npz",),
     "world_models": ("ensemble.msgpack", "ensemble_holdout.msgpack", "world_models.json"),
@@ -34,7 +35,8 @@ def stage_keys(data: dict) -> dict[str, str]:
 
     # The dataset entry is the full dataset; the ratio picks the world models' part of it.
     full = dict(data["dataset"])
-    full["params"] = {k: v for k, v in dict(full.get("params") or {}).items() if k not in SUBSAMPLE_KEYS}
+    full["params"] = {k: _with_file_content(v) for k, v in dict(full.get("params") or {}).items()
+                      if k not in SUBSAMPLE_KEYS + NOT_THE_DATA_KEYS}
     dataset = digest({"powerkit": __version__, "seed": data.get("seed", 0), "env": data["env"], "dataset": full})
     params = dict(data["dataset"].get("params") or {})
     ratio = params.get("ratio", 100)
@@ -44,6 +46,24 @@ def stage_keys(data: dict) -> dict[str, str]:
     world_model["ensemble"] = ensemble  # routing changes how envs step, not what is trained
     return {"dataset": dataset,
             "world_models": digest({"dataset": dataset, "subsample": subsample, "world_model": world_model})}
+
+
+def _with_file_content(value):
+    """A param naming an existing file is keyed by the file's contents too, so a dataset file
+    replaced at the same path is read again instead of served stale from the cache."""
+    if not isinstance(value, str) or not value:
+        return value
+    try:
+        path = Path(value).expanduser()
+        if not path.is_file():
+            return value  # the loader reports a missing file; nothing to fingerprint
+        digest = hashlib.sha256()
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    except OSError:
+        return value
+    return {"path": value, "sha256": digest.hexdigest()}
 
 
 class StageCache:

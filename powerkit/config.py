@@ -129,6 +129,18 @@ class CuratedDatasetParams(DatasetParams):
 class FileDatasetParams(DatasetParams):
     path: str = Field(..., description="A .npz written by powerkit (dataset: curated, save_to).")
 
+    @field_validator("path")
+    @classmethod
+    def _path_is_a_file(cls, path: str) -> str:
+        # Checked at validation (no JAX), so a study does not find out only when a cell's turn comes.
+        from pathlib import Path
+
+        if not Path(path).expanduser().is_file():
+            what = "is a directory" if Path(path).expanduser().is_dir() else "no such file"
+            raise ValueError(f"{path}: {what} (make a dataset file with `dataset: curated` and `save_to`, "
+                             "or check the path; relative paths are from the working directory)")
+        return path
+
 
 # --- world model ------------------------------------------------------------------------
 

@@ -34,9 +34,55 @@ def test_missing_file_names_the_path(tmp_path):
 
 def test_corrupt_file_is_a_clear_error(tmp_path):
     path = tmp_path / "bad.npz"
-    path.write_bytes(b"this is not a zip archive")
+    # Random bytes made numpy suggest unpickling ("allow_pickle=..."), which we never do.
+    path.write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(PowerkitError, match="bad.npz: not an .npz file") as err:
+        Transitions.load(path)
+    assert "pickle" not in str(err.value)
+    good = small().save(tmp_path / "good.npz")
+    path.write_bytes(good.read_bytes()[:200])  # a truncated zip: numpy's own reason is kept
     with pytest.raises(PowerkitError, match="bad.npz: not a readable .npz"):
         Transitions.load(path)
+
+
+def file_ctx(action_spec):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(env=SimpleNamespace(env_id="CartPole-v1", obs_dim=4, action_spec=action_spec))
+
+
+@pytest.mark.parametrize("action, message", [
+    (np.arange(10) % 7, r"actions span 0\.\.6, but the env has 2 actions"),
+    (np.zeros((10, 1), np.float32), r"actions are float32 \[10, 1\], but the env's are discrete"),
+])
+def test_file_dataset_whose_actions_do_not_fit_the_env_is_refused(tmp_path, action, message):
+    import dataclasses
+
+    from powerkit.config import FileDatasetParams
+    from powerkit.data.files import load_dataset
+    from powerkit.envs.spaces import ActionSpec
+
+    path = dataclasses.replace(small(), action=action).save(tmp_path / "d.npz")
+    ctx = file_ctx(ActionSpec(discrete=True, size=2))
+    with pytest.raises(PowerkitError, match=message):
+        load_dataset(FileDatasetParams(path=str(path)), ctx)
+    ok = small().save(tmp_path / "ok.npz")
+    assert len(load_dataset(FileDatasetParams(path=str(ok)), ctx)) == 10
+
+
+def test_file_dataset_with_nan_rows_is_refused(tmp_path):
+    import dataclasses
+
+    from powerkit.config import FileDatasetParams
+    from powerkit.data.files import load_dataset
+    from powerkit.envs.spaces import ActionSpec
+
+    data = small()
+    next_obs = data.next_obs.copy()
+    next_obs[[2, 5], 1] = np.nan
+    path = dataclasses.replace(data, next_obs=next_obs).save(tmp_path / "d.npz")
+    with pytest.raises(PowerkitError, match="'next_obs' has 2 rows with NaN or inf"):
+        load_dataset(FileDatasetParams(path=str(path)), file_ctx(ActionSpec(discrete=True, size=2)))
 
 
 def test_missing_arrays_are_named(tmp_path):
@@ -53,8 +99,15 @@ def test_mismatched_lengths_are_rejected():
 
 
 def test_save_is_atomic_and_leaves_no_temp_files(tmp_path):
+    import os
+    import stat
+
     small().save(tmp_path / "d.npz")
     assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]
+    # Readable like any new file under the umask (the temp file's 0600 must not stick).
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert stat.S_IMODE((tmp_path / "d.npz").stat().st_mode) == 0o666 & ~umask
 
 
 def test_subsample_is_a_fixed_transition_level_part_that_keeps_start_states():

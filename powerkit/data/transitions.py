@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from powerkit.errors import PowerkitError
+from powerkit.rundir import new_file_mode
 
 FORMAT_VERSION = 1
 ARRAY_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "start_obs")
@@ -92,6 +93,7 @@ class Transitions:
                     behavior_returns=np.asarray(self.behavior_returns, np.float64),
                     **{k: getattr(self, k) for k in ARRAY_KEYS},
                 )
+            os.chmod(tmp, new_file_mode())
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):
@@ -104,6 +106,11 @@ class Transitions:
         if not path.is_file():
             raise PowerkitError(f"dataset file {path}: no such file (make one with `dataset: curated` "
                                 "and `save_to`, or check the path)")
+        with path.open("rb") as f:
+            magic = f.read(4)
+        if magic != b"PK\x03\x04":  # every .npz is a zip archive; anything else is not one
+            raise PowerkitError(f"dataset file {path}: not an .npz file (it does not start like a zip archive); "
+                                "point dataset.params.path at a file that `dataset: curated` with `save_to` wrote")
         try:
             with np.load(path, allow_pickle=False) as data:
                 contents = {k: data[k] for k in data.files}
