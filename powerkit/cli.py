@@ -23,9 +23,16 @@ def _print_problems(path: str, problems: Sequence[str]) -> None:
 
 
 def _split_targets(targets: Sequence[str]) -> tuple[list[str], list[str]]:
-    """``run``'s positionals: manifests, and ``KEY=VALUE`` overrides applied to each."""
-    manifests = [t for t in targets if "=" not in t]
-    overrides = [t for t in targets if "=" in t]
+    """``run``'s positionals: manifests, and ``KEY=VALUE`` overrides applied to each.
+
+    An existing file is a manifest even with ``=`` in its path (a sweep cell's saved
+    ``runs/study/sampler=dr,ratio=5/manifest.yaml``); a KEY never holds a ``/``."""
+
+    def is_manifest(t: str) -> bool:
+        return "=" not in t or Path(t).is_file() or "/" in t.split("=", 1)[0]
+
+    manifests = [t for t in targets if is_manifest(t)]
+    overrides = [t for t in targets if not is_manifest(t)]
     return manifests, overrides
 
 
@@ -40,7 +47,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         plan = plan_runs(manifests, overrides, out=Path(args.out) if args.out else None)
     except ManifestError as e:
-        _print_problems(getattr(e, "path", " ".join(manifests)), e.problems)
+        for path, problems in getattr(e, "by_path", None) or [(getattr(e, "path", " ".join(manifests)), e.problems)]:
+            _print_problems(path, problems)
         return 2
     if args.dry_run:
         plan.print()
@@ -63,11 +71,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from powerkit.report import build_report, write_report
+    from powerkit.report import checked_report, write_report
 
     dirs = [Path(d) for d in args.dirs]
     if args.format == "json":
-        report = build_report(dirs)
+        report = checked_report(dirs)
         text = json.dumps(report, indent=2)
         if args.out:
             out = Path(args.out)
@@ -116,10 +124,11 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
         print(json.dumps({"components": rows, "broken": broken}, indent=2))
     else:
         from rich.console import Console
-        from rich.table import Table
+        from rich.table import Column, Table
 
         columns = ("kind", "name", "distribution", "version", "description")
-        table = Table(*columns)
+        # Names are copied into manifests: never cut them; the description wraps instead.
+        table = Table(*(Column(c, no_wrap=c != "description", min_width=len(c)) for c in columns))
         for row in rows:
             table.add_row(*(row[k] for k in columns))
         Console().print(table)

@@ -339,7 +339,8 @@ def validate_manifest(
         try:
             params[stage] = component.params.model_validate(raw)
         except ValidationError as e:
-            problems += _pydantic_problems(e, (stage, "params"), component.params)
+            problems += [(loc, _other_plugins_param(registry, kind, component, stage, loc, message))
+                         for loc, message in _pydantic_problems(e, (stage, "params"), component.params)]
 
     if manifest is not None:
         problems += manifest.cross_stage_problems()
@@ -352,8 +353,11 @@ def validate_manifest(
 
 
 def _read_yaml(path: Path) -> DictConfig:
+    if path.is_dir():
+        raise ManifestError(f"{path}: is a directory; give a manifest file (e.g. {path}/manifest.yaml)")
     if not path.is_file():
-        raise ManifestError(f"{path}: no such manifest file")
+        hint = "" if path.suffix or "/" in str(path) else " (an override needs KEY=VALUE, e.g. agent.params.lr=1e-3)"
+        raise ManifestError(f"{path}: no such manifest file{hint}")
     try:
         # OmegaConf.load, not yaml.safe_load: it reads `1e-3` as a float and rejects
         # duplicate keys, the same YAML dialect as the dotlist overrides.
@@ -392,7 +396,12 @@ def _apply_overrides(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
             problems.append(f"override '{override}': expected KEY=VALUE, e.g. agent.params.lr=1e-3")
             continue
         try:
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override]))
+            if "[" in key:  # a list item, written as problems name it: world_model.params.hidden_sizes[0]=64
+                value = OmegaConf.from_dotlist([f"value={override.partition('=')[2]}"])["value"]
+                cfg = cfg.copy()
+                OmegaConf.update(cfg, key.strip(), value, merge=True)
+            else:
+                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override]))
         except yaml.YAMLError as e:
             problems.append(f"override '{override}': cannot parse the value: {_yaml_text(e)}")
         except (OmegaConfBaseException, TypeError, ValueError) as e:
@@ -465,6 +474,20 @@ def _pydantic_problems(
                 message += f" (got {_short_repr(e['input'])})"
         out.append((prefix + loc, message))
     return out
+
+
+def _other_plugins_param(registry: Registry, kind: str, component: Component, stage: str,
+                         loc: Loc, message: str) -> str:
+    """An unknown param that another plugin of the stage's kind takes is usually left over
+    from switching plugins by override (``dataset.plugin=file``): say so, and how to clear it."""
+    if not message.startswith("unknown field") or len(loc) != 3:
+        return message
+    owners = [c.name for c in registry.components(kind)
+              if c.name != component.name and c.params is not None and loc[2] in c.params.model_fields]
+    if not owners:
+        return message
+    return (f"unknown field: a param of {kind} plugin '{owners[0]}', not of '{component.name}' "
+            f"(if it is left over from switching plugins, clear the old params with {stage}.params=null)")
 
 
 def _short_repr(value: Any, limit: int = 60) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import shutil
 import time
 from dataclasses import dataclass
 from datetime import datetime
@@ -81,10 +82,17 @@ def prepare_run_dir(resolved: ResolvedManifest, out: Path | None) -> Path:
     run_dir = Path(out) if out is not None else new_run_dir(resolved.manifest.name)
     manifest_text = resolved.to_yaml()
     existing = run_dir / "manifest.yaml"
+    if run_dir.exists() and not run_dir.is_dir():
+        raise PowerkitError(f"--out {run_dir}: is a file, not a directory; choose another --out")
     if existing.exists() and existing.read_text() != manifest_text:
-        raise PowerkitError(
-            f"{run_dir} holds a run of a different manifest; choose another --out, or delete it to start over"
-        )
+        if StageRecord(run_dir).data:
+            raise PowerkitError(
+                f"{run_dir} holds a run of a different manifest; choose another --out, or delete it to start over"
+            )
+        # An attempt that failed before finishing any stage (a typo'd env id, a missing
+        # dataset file) holds nothing to resume: its logs go, the fixed manifest starts over.
+        (run_dir / "metrics.jsonl").unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(existing, manifest_text)
     return run_dir
@@ -156,6 +164,9 @@ def run_pipeline(
             stage_cache.store("dataset", keys["dataset"], run_dir)
             record.finish("dataset", secs)
         dataset_params = resolved.params_of("dataset")
+        save_to = getattr(dataset_params, "save_to", None)
+        if save_to and not Path(save_to).exists():  # a cache hit or a resume skipped the factory's save
+            full_dataset.save(save_to)
         ratio = float(getattr(dataset_params, "ratio", 100))
         dataset = full_dataset.subsample(ratio, int(getattr(dataset_params, "subsample_seed", 0)))
 

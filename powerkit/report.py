@@ -53,7 +53,17 @@ def _gap(curve: dict) -> float | None:
 
 
 def _run_entry(path: Path) -> dict[str, Any]:
-    r = json.loads(path.read_text())
+    from powerkit.errors import PowerkitError
+
+    try:
+        return _entry_of(path, json.loads(path.read_text()))
+    except json.JSONDecodeError as e:
+        raise PowerkitError(f"{path}: not valid JSON ({e})") from e
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
+        raise PowerkitError(f"{path}: not a powerkit results.json (no {e} where one is expected)") from e
+
+
+def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
     ev, wm, agent = r["eval"], r["world_models"], r["agent"]
     seeds = ev.get("seed_return_means") or [ev["return_mean"]]
     return {
@@ -77,7 +87,14 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
     """The report's numbers as a plain dict (what ``--format json`` prints)."""
     from powerkit.evaluate.aggregate import aggregate_seeds
 
-    entries = [_run_entry(p) for p in find_results(dirs)]
+    from powerkit.errors import PowerkitError
+
+    entries, skipped = [], []
+    for path in find_results(dirs):
+        try:
+            entries.append(_run_entry(path))
+        except PowerkitError as e:  # a foreign or damaged file must not hide the other runs
+            skipped.append(str(e))
     cells: dict[tuple, list[dict]] = {}
     for e in entries:
         cells.setdefault((e["env"], e["sampler"], e["ratio"]), []).append(e)
@@ -112,7 +129,8 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
     curves = [{"env": e["env"], "sampler": e["sampler"], "ratio": e["ratio"], "run_dir": e["run_dir"],
                **{k: e["curve"].get(k) for k in ("env_steps", "in_model_return", "real_return")}}
               for e in entries]
-    return {"runs": len(entries), "returns": returns, "world_models": world_models, "curves": curves}
+    return {"runs": len(entries), "returns": returns, "world_models": world_models, "curves": curves,
+            "skipped": skipped}
 
 
 # --- markdown and plots ---------------------------------------------------------------
@@ -208,6 +226,7 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
     lines = ["# powerkit report", "", f"{report['runs']} run(s). Returns are real-env returns of the trained agents "
              "(per seed: the mean over its evaluation episodes), aggregated over seeds with rliable: "
              "IQM, mean and median with 95% stratified-bootstrap confidence intervals.", ""]
+    lines += [f"Skipped: {reason}" for reason in report.get("skipped", [])] + ([""] if report.get("skipped") else [])
     lines += ["## Real-env return", "",
               "| env | sampler | % data | transitions | seeds | IQM [95% CI] | mean [95% CI] | median | random |",
               "|---|---|---:|---:|---:|---|---|---:|---:|"]
@@ -236,14 +255,28 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def checked_report(dirs: Iterable[Path]) -> dict[str, Any]:
+    """``build_report``, refusing an empty one; files it skipped are warned about on stderr."""
+    import sys
+
+    from powerkit.errors import PowerkitError
+
+    dirs = list(dirs)
+    report = build_report(dirs)
+    for reason in report["skipped"]:
+        print(f"warning: skipped {reason}", file=sys.stderr)
+    if not report["runs"]:
+        raise PowerkitError(f"report: no results.json of a finished run under {', '.join(map(str, dirs))} "
+                            "(has a run finished?)")
+    return report
+
+
 def write_report(dirs: Iterable[Path], out: Path) -> Path:
     """Write ``report.md``, ``report.json`` and the PNG plots into ``out``; returns report.md."""
     from powerkit.errors import PowerkitError
 
     dirs = list(dirs)
-    report = build_report(dirs)
-    if not report["runs"]:
-        raise PowerkitError(f"report: no results.json under {', '.join(map(str, dirs))} (has a run finished?)")
+    report = checked_report(dirs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     plots = _plots(report, out)

@@ -45,13 +45,16 @@ class RunPlan:
 
 def plan_runs(manifests: Sequence[str | Path], overrides: Sequence[str] = (), out: Path | None = None) -> RunPlan:
     """Validate every cell of every manifest and give each a run directory."""
-    cells_by_manifest = []
+    cells_by_manifest, failed = [], []
     for path in manifests:
         try:
             cells_by_manifest.append((Path(path), load_sweep(path, overrides)))
-        except ManifestError as e:
-            e.path = str(path)
-            raise
+        except ManifestError as e:  # every manifest's problems, as validate reports them
+            failed.append((str(path), e.problems))
+    if failed:
+        error = ManifestError([p for _, problems in failed for p in problems])
+        error.path, error.by_path = failed[0][0], failed
+        raise error
     names = [cells[0].resolved.manifest.name for _, cells in cells_by_manifest]
     if len(set(names)) != len(names):
         raise ManifestError([f"two manifests are named {n!r}; give each its own name" for n in sorted(

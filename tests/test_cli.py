@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import types
+from pathlib import Path
 
 import pytest
 
@@ -107,9 +108,25 @@ def test_run_prints_the_run_directory(good, fake_pipeline, tmp_path, capsys):
     assert fake_pipeline[-1][2] is None
 
 
-def test_run_with_an_invalid_manifest_exits_2_without_running(bad, fake_pipeline, capsys):
+def test_run_takes_a_saved_sweep_cell_manifest_whose_path_holds_an_equals_sign(good, fake_pipeline, tmp_path):
+    cell = tmp_path / "study" / "sampler=dr,ratio=5" / "manifest.yaml"
+    cell.parent.mkdir(parents=True)
+    cell.write_text(Path(good).read_text())
+    assert main(["run", str(cell), "seed=2", "--out", str(tmp_path / "o")]) == 0
+    [(resolved, _, _)] = fake_pipeline
+    assert resolved.manifest.seed == 2  # the file ran, and seed=2 stayed an override
+
+
+def test_run_with_an_invalid_manifest_exits_2_without_running(bad, good, tmp_path, fake_pipeline, capsys):
+    bad2 = tmp_path / "bad2.yaml"
+    bad2.write_text(Path(good).read_text().replace("episodes: 5", "episodes: many"))
     assert main(["run", bad, "seed=1"]) == 2
     assert f"{bad}: 2 problem(s)" in capsys.readouterr().err
+    assert fake_pipeline == []
+    # A study of several manifests reports every bad one, as validate does.
+    assert main(["run", bad, good, str(bad2), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: 2 problem(s)" in err and f"{bad2}: 1 problem(s)" in err and str(good) not in err
     assert fake_pipeline == []
 
 

@@ -214,6 +214,37 @@ def test_overrides_are_applied_and_typed(write, registry):
     assert resolved.manifest.world_model.ensemble.members == 5
 
 
+def test_a_list_item_is_overridden_by_the_path_problems_print(write, registry):
+    path = write(**r("{epochs: 1}", "{epochs: 1, hidden_sizes: [32, 32]}"))
+    resolved = load_manifest(path, ["world_model.params.hidden_sizes[0]=64"], registry=registry)
+    assert resolved.data["world_model"]["params"]["hidden_sizes"] == [64, 32]
+    assert problems_of(path, registry, ["world_model.params.hidden_sizes[9]=64"]) == [
+        "override 'world_model.params.hidden_sizes[9]=64': list index out of range"
+    ]
+
+
+def test_switching_plugins_by_override_names_the_old_plugins_params(write, registry, tmp_path):
+    data = tmp_path / "data.npz"
+    data.write_bytes(b"")  # validation checks that the file exists; loading it is the run's job
+    switch = ["dataset.plugin=file", f"dataset.params.path={data}"]
+    problems = problems_of(write(), registry, switch)
+    assert problems == [
+        f"dataset.params.{key}: unknown field: a param of dataset plugin 'curated', not of 'file' "
+        "(if it is left over from switching plugins, clear the old params with dataset.params=null)"
+        for key in ("transitions", "checkpoints")
+    ]
+    # ...and the way out it names works (a typo is still a typo).
+    resolved = load_manifest(write(), ["dataset.params=null", *switch], registry=registry)
+    assert resolved.data["dataset"] == {"plugin": "file", "params": {"path": str(data)}}
+    # A missing file is a validation problem already, not a surprise when the run starts.
+    [missing] = problems_of(write(), registry, ["dataset.params=null", "dataset.plugin=file",
+                                                 f"dataset.params.path={tmp_path / 'absent.npz'}"])
+    assert missing.startswith(f"dataset.params.path: {tmp_path / 'absent.npz'}: no such file (make a dataset file")
+    assert problems_of(write(), registry, ["dataset.params.transitons=5"]) == [
+        "dataset.params.transitons: unknown field (did you mean 'transitions'?)"
+    ]
+
+
 def test_overrides_feed_interpolations(write, registry):
     path = write(**r("{episodes: 5}", "{episodes: '${dataset.params.checkpoints}'}"))
     resolved = load_manifest(path, ["dataset.params.checkpoints=9"], registry=registry)
@@ -235,6 +266,13 @@ def test_override_typo_is_an_unknown_field(write, registry):
 def test_missing_file(tmp_path, registry):
     path = tmp_path / "nope.yaml"
     assert problems_of(path, registry) == [f"{path}: no such manifest file"]
+    assert problems_of(tmp_path, registry) == [
+        f"{tmp_path}: is a directory; give a manifest file (e.g. {tmp_path}/manifest.yaml)"
+    ]
+    # A bare word is most likely an override missing its '=': say so.
+    assert problems_of(Path("lr"), registry) == [
+        "lr: no such manifest file (an override needs KEY=VALUE, e.g. agent.params.lr=1e-3)"
+    ]
 
 
 def test_yaml_syntax_error_names_file_and_line(write, registry):

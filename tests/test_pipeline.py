@@ -82,10 +82,17 @@ def test_a_crashed_run_resumes_and_matches_an_uninterrupted_one(tiny_run, tmp_pa
 
 
 def test_another_sampler_reuses_the_cached_dataset_and_ensemble(tiny_run, stage_cache, tmp_path):
-    out = run_pipeline(load_manifest(TINY, overrides=["sampler.plugin=dr_step"]), out=tmp_path / "dr_step",
-                       show_progress=False, cache=stage_cache)
+    # save_to names where to copy the dataset, not what it is: still a cache hit, and the copy is made.
+    saved = tmp_path / "saved" / "cartpole.npz"
+    out = run_pipeline(load_manifest(TINY, overrides=["sampler.plugin=dr_step", f"dataset.params.save_to={saved}"]),
+                       out=tmp_path / "dr_step", show_progress=False, cache=stage_cache)
     r, base = results(out), results(tiny_run)
     assert r["cached_stages"] == ["dataset", "world_models"]
+    from powerkit.data.transitions import Transitions
+
+    copy, made = Transitions.load(saved), Transitions.load(out / "dataset.npz")
+    np.testing.assert_array_equal(copy.obs, made.obs)
+    np.testing.assert_array_equal(copy.action, made.action)
     assert r["world_models"]["val_loss"] == base["world_models"]["val_loss"]
     assert r["agent"]["sampler"] == "dr_step"
     # Another world-model setting is a different ensemble: only the dataset is reused.
@@ -98,6 +105,22 @@ def test_out_dir_of_another_manifest_is_refused(tiny_run):
     other = load_manifest(TINY, overrides=["seed=1"])
     with pytest.raises(PowerkitError, match="different manifest"):
         run_pipeline(other, out=tiny_run, show_progress=False)
+
+
+def test_out_dir_of_an_attempt_that_finished_no_stage_takes_the_fixed_manifest(tmp_path):
+    from powerkit.pipeline import prepare_run_dir
+
+    out = tmp_path / "run"
+    typo = load_manifest(TINY, overrides=["env.params.env_id=CartPol-v1"])
+    with pytest.raises(PowerkitError, match="CartPol-v1"):
+        run_pipeline(typo, out=out, show_progress=False, cache=None)
+    assert (out / "manifest.yaml").exists() and not (out / "stages.json").exists()
+    fixed = load_manifest(TINY)
+    assert prepare_run_dir(fixed, out) == out  # nothing finished: starting over is safe
+    assert (out / "manifest.yaml").read_text() == fixed.to_yaml()
+    (out / "not-a-dir").write_text("x")
+    with pytest.raises(PowerkitError, match="is a file"):
+        prepare_run_dir(fixed, out / "not-a-dir")
 
 
 def test_file_dataset_reloads_a_saved_dataset(tiny_run, cartpole_env):

@@ -28,9 +28,11 @@ def test_sweep_cells_are_the_grid_each_validated():
 def test_a_problem_of_some_cells_names_them_and_a_shared_one_appears_once():
     with pytest.raises(ManifestError) as e:
         load_sweep(SWEEP, ["sampler.params.member=0"])  # wm has `member`, dr does not
+    hint = ("unknown field: a param of sampler plugin 'wm', not of 'dr' "
+            "(if it is left over from switching plugins, clear the old params with sampler.params=null)")
     assert e.value.problems == [
-        "sampler.params.member: unknown field (sweep cell sampler=dr,ratio=20)",
-        "sampler.params.member: unknown field (sweep cell sampler=dr,ratio=100)",
+        f"sampler.params.member: {hint} (sweep cell sampler=dr,ratio=20)",
+        f"sampler.params.member: {hint} (sweep cell sampler=dr,ratio=100)",
     ]
     with pytest.raises(ManifestError) as e:
         load_sweep(SWEEP, ["evaluate.seedz=3"])
@@ -147,3 +149,22 @@ def test_running_a_finished_sweep_again_skips_every_cell(sweep_run, stage_cache,
 def test_report_of_a_directory_without_runs_is_a_clear_error(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 1
     assert "no results.json" in capsys.readouterr().err
+
+
+def test_report_skips_a_foreign_or_damaged_results_json_and_says_so(sweep_run, tmp_path, capsys):
+    import shutil
+
+    study = tmp_path / "study"
+    shutil.copytree(sweep_run / CELLS[0], study / "good")
+    (study / "foreign").mkdir()
+    (study / "foreign" / "results.json").write_text('{"name": 1}')
+    (study / "broken").mkdir()
+    (study / "broken" / "results.json").write_text("garbage{")
+    assert main(["report", str(study), "--format", "json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["runs"] == 1
+    assert "warning: skipped" in captured.err and "foreign/results.json: not a powerkit results.json" in captured.err
+    assert "broken/results.json: not valid JSON" in captured.err
+    # Nothing usable at all: an error, in either format.
+    assert main(["report", str(study / "foreign"), "--format", "json"]) == 1
+    assert "no results.json of a finished run" in capsys.readouterr().err
