@@ -102,3 +102,8 @@ def test_wm_keeps_one_member_for_the_whole_run():
     levels = {int(sampler.sample(state, k)[0]) for k in jax.random.split(jax.random.PRNGKey(5), 50)}
     assert len(levels) == 1
     assert float(sampler.weights(state).max()) == 1.0
+    # ...and that member is drawn at random at initialisation, uniformly over the members.
+    members = jax.vmap(lambda k: sampler.sample(sampler.init(k, 10), jax.random.PRNGKey(0))[0])(
+        jax.random.split(jax.random.PRNGKey(6), 2000))
+    freq = np.bincount(np.asarray(members), minlength=10) / 2000
+    np.testing.assert_allclose(freq, 0.1, atol=0.025)
