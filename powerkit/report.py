@@ -99,13 +99,19 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
     for e in entries:
         cells.setdefault((e["env"], e["sampler"], e["ratio"]), []).append(e)
 
-    returns = []
+    returns, warnings = [], []
     for (env, sampler, ratio), runs in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])):
         seeds = [s for r in runs for s in r["seed_return_means"]]
         agg = runs[0]["aggregate"] if len(runs) == 1 and runs[0]["aggregate"] else aggregate_seeds(np.asarray(seeds))
         gaps = [r["exploitation_gap"] for r in runs if r["exploitation_gap"] is not None]
+        names = sorted({r["name"] for r in runs})
+        if len(names) > 1:  # pooled as seeds of one cell, though they came from different manifests
+            warnings.append(f"{env} / {sampler} / {ratio:g}% pools runs of {len(names)} manifests "
+                            f"({', '.join(names)}); report them from separate directories if they differ "
+                            "in more than the seed")
         returns.append({
             "env": env, "sampler": sampler, "ratio": ratio, "transitions": runs[0]["transitions"],
+            "manifests": names,
             "runs": [r["run_dir"] for r in runs], "seeds": len(seeds), "seed_return_means": seeds,
             "iqm": agg["iqm"], "mean": agg["mean"], "median": agg["median"],
             "random_return_mean": float(np.mean([r["random_return_mean"] for r in runs])),
@@ -130,7 +136,7 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
                **{k: e["curve"].get(k) for k in ("env_steps", "in_model_return", "real_return")}}
               for e in entries]
     return {"runs": len(entries), "returns": returns, "world_models": world_models, "curves": curves,
-            "skipped": skipped}
+            "skipped": skipped, "warnings": warnings}
 
 
 # --- markdown and plots ---------------------------------------------------------------
@@ -226,7 +232,9 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
     lines = ["# powerkit report", "", f"{report['runs']} run(s). Returns are real-env returns of the trained agents "
              "(per seed: the mean over its evaluation episodes), aggregated over seeds with rliable: "
              "IQM, mean and median with 95% stratified-bootstrap confidence intervals.", ""]
-    lines += [f"Skipped: {reason}" for reason in report.get("skipped", [])] + ([""] if report.get("skipped") else [])
+    notes = [f"Skipped: {reason}" for reason in report.get("skipped", [])]
+    notes += [f"Warning: {warning}" for warning in report.get("warnings", [])]
+    lines += [f"- {note}" for note in notes] + ([""] if notes else [])
     lines += ["## Real-env return", "",
               "| env | sampler | % data | transitions | seeds | IQM [95% CI] | mean [95% CI] | median | random |",
               "|---|---|---:|---:|---:|---|---|---:|---:|"]
@@ -265,6 +273,8 @@ def checked_report(dirs: Iterable[Path]) -> dict[str, Any]:
     report = build_report(dirs)
     for reason in report["skipped"]:
         print(f"warning: skipped {reason}", file=sys.stderr)
+    for warning in report["warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)
     if not report["runs"]:
         raise PowerkitError(f"report: no results.json of a finished run under {', '.join(map(str, dirs))} "
                             "(has a run finished?)")

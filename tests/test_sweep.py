@@ -163,8 +163,25 @@ def test_report_skips_a_foreign_or_damaged_results_json_and_says_so(sweep_run, t
     assert main(["report", str(study), "--format", "json"]) == 0
     captured = capsys.readouterr()
     assert json.loads(captured.out)["runs"] == 1
+    assert json.loads(captured.out)["warnings"] == []
     assert "warning: skipped" in captured.err and "foreign/results.json: not a powerkit results.json" in captured.err
     assert "broken/results.json: not valid JSON" in captured.err
     # Nothing usable at all: an error, in either format.
     assert main(["report", str(study / "foreign"), "--format", "json"]) == 1
     assert "no results.json of a finished run" in capsys.readouterr().err
+
+
+def test_report_warns_when_a_cell_pools_runs_of_different_manifests(sweep_run, tmp_path, capsys):
+    import shutil
+
+    study = tmp_path / "study"
+    shutil.copytree(sweep_run / CELLS[0], study / "a")
+    shutil.copytree(sweep_run / CELLS[0], study / "b")
+    other = json.loads((study / "b" / "results.json").read_text())
+    other["name"] = "lr-sweep"
+    (study / "b" / "results.json").write_text(json.dumps(other))
+    assert main(["report", str(study), "--format", "json"]) == 0
+    captured = capsys.readouterr()
+    [row] = json.loads(captured.out)["returns"]
+    assert len(row["runs"]) == 2 and row["manifests"] == sorted([other["name"], results(sweep_run / CELLS[0])["name"]])
+    assert "pools runs of 2 manifests" in captured.err
