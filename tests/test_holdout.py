@@ -25,3 +25,38 @@ def test_patience_stops_after_intervals_without_improvement():
     no_patience = EarlyStopping(EarlyStoppingSpec())
     assert not any(no_patience.observe(i, np.array([10.0 - i])) for i in range(5))
     assert no_patience.best_step == 0 and "trained to the end" in no_patience.reason
+
+
+def test_holdout_rollout_returns_are_each_members_own_episode_returns():
+    """Two synthetic hold-out members: one keeps the pole up (every step until the time
+    limit earns reward 1), one knocks it over on the first step (return 1). The evaluator
+    must return each member's own return, not a mix."""
+    import jax
+    import jax.numpy as jnp
+
+    from powerkit.envs.spaces import ActionSpec
+    from powerkit.envs.termination import cartpole_terminated
+    from powerkit.evaluate.holdout import model_episodes
+    from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
+    from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, Normalizer, init_layers
+
+    spec = MLPSpec(4, ActionSpec(discrete=True, size=2), (8,), "relu")
+    layers = init_layers(spec, jax.random.split(jax.random.PRNGKey(0), 2))
+    # Output = the last bias alone; targets are (Δobs, reward) = mean + std * output.
+    layers[-1] = {"w": jnp.zeros_like(layers[-1]["w"]),
+                  "b": jnp.array([[0.0, 0, 0, 0, 0], [10.0, 10, 10, 10, 0]])}
+    params = EnsembleParams(layers, Normalizer(jnp.zeros(4), jnp.ones(4)),
+                            Normalizer(jnp.array([0.0, 0, 0, 0, 1]), jnp.ones(5)))
+    start = jnp.zeros((4, 4))
+    env = WorldModelEnv(spec, WorldModelEnvParams(params, start), cartpole_terminated, 20, None, None)
+
+    def always_left(carry, obs, key):
+        return jnp.zeros(obs.shape[0], jnp.int32), carry
+
+    returns = [np.asarray(model_episodes(env, env.default_params, always_left, (), jax.random.PRNGKey(m), m, 3))
+               for m in (0, 1)]
+    np.testing.assert_allclose(returns[0], 20.0)  # alive until the 20-step limit
+    np.testing.assert_allclose(returns[1], 1.0)  # x jumps to 10 > 2.4: over after one step
+    stop = EarlyStopping(EarlyStoppingSpec(watch="holdout_lcb"))
+    stop.observe(1, np.array([r.mean() for r in returns]))
+    assert stop.curve[0]["mean"] == 10.5 and stop.curve[0]["std"] == 9.5
