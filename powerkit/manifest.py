@@ -656,5 +656,34 @@ def manifest_json_schema(registry: Registry | None = None) -> dict[str, Any]:
         "title": "powerkit manifest",
         "$defs": defs,
     }
+    _admit_interpolations(schema)
     return schema
+
+
+# What OmegaConf resolves before validation: `${...}` interpolations and the `???` marker.
+INTERPOLATION_SCHEMA = {"type": "string", "pattern": r"^(\$\{.+\}|\?\?\?)$",
+                        "description": "An OmegaConf interpolation (${...}) or ???, resolved before validation."}
+
+
+def _admit_interpolations(node: Any) -> None:
+    """Let every leaf value also be an interpolation, so an editor using the schema does not
+    flag ``episodes: "${dataset.params.checkpoints}"``; `powerkit validate` types the result."""
+    if isinstance(node, list):
+        for item in node:
+            _admit_interpolations(item)
+        return
+    if not isinstance(node, dict):
+        return
+    for key, value in node.items():
+        if key == "properties" and isinstance(value, dict):
+            for name, prop in value.items():
+                is_leaf = isinstance(prop, dict) and not {"$ref", "properties", "const"} & prop.keys() \
+                    and prop.get("type") != "object"
+                if is_leaf and prop.get("type") != "string":
+                    value[name] = {"anyOf": [prop, INTERPOLATION_SCHEMA],
+                                   **{k: prop[k] for k in ("title", "description", "default") if k in prop}}
+                else:
+                    _admit_interpolations(prop)
+        else:
+            _admit_interpolations(value)
 

@@ -347,3 +347,18 @@ def test_early_stopping_without_holdout_members_is_an_error():
     assert err.value.problems == ["agent.early_stopping: needs hold-out members: set world_model.ensemble.holdout > 0"]
     ok = load_manifest(tiny, overrides=["agent.early_stopping.patience=2", "world_model.ensemble.holdout=2"])
     assert ok.manifest.agent.early_stopping.patience == 2 and ok.manifest.world_model.ensemble.holdout == 2
+
+
+def test_json_schema_accepts_what_validate_accepts_and_rejects_a_typo(registry):
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(manifest_json_schema(registry))
+    validator.check_schema(validator.schema)
+    data = OmegaConf.to_container(OmegaConf.create(VALID))
+    data["evaluate"]["params"]["episodes"] = "${dataset.params.checkpoints}"  # docs' own example
+    data["agent"]["params"]["lr"] = "???"
+    assert list(validator.iter_errors(data)) == []
+    data["world_model"]["params"]["epocs"] = 1
+    data["evaluate"]["params"]["episodes"] = "five"  # neither an integer nor an interpolation
+    errors = sorted(".".join(map(str, e.absolute_path)) for e in validator.iter_errors(data))
+    assert errors == ["evaluate.params.episodes", "world_model.params"], errors
