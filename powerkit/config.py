@@ -6,6 +6,7 @@ to check manifests without paying for (or needing) a JAX start-up.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -133,10 +134,9 @@ class FileDatasetParams(DatasetParams):
     @classmethod
     def _path_is_a_file(cls, path: str) -> str:
         # Checked at validation (no JAX), so a study does not find out only when a cell's turn comes.
-        from pathlib import Path
-
-        if not Path(path).expanduser().is_file():
-            what = "is a directory" if Path(path).expanduser().is_dir() else "no such file"
+        file = Path(path).expanduser()
+        if not file.is_file():
+            what = "is a directory" if file.is_dir() else "no such file"
             raise ValueError(f"{path}: {what} (make a dataset file with `dataset: curated` and `save_to`, "
                              "or check the path; relative paths are from the working directory)")
         return path

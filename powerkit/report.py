@@ -20,6 +20,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from powerkit.errors import PowerkitError
 from powerkit.rundir import atomic_write_text
 
 SINGLE_MODEL = "wm"
@@ -34,8 +35,6 @@ def find_results(dirs: Iterable[Path]) -> list[Path]:
             found.append(d)
             continue
         if not d.is_dir():
-            from powerkit.errors import PowerkitError
-
             raise PowerkitError(f"report: {d} is not a directory of runs")
         found += [p for p in sorted(d.rglob("results.json")) if ".cache" not in p.parts]
     return found
@@ -53,8 +52,6 @@ def _gap(curve: dict) -> float | None:
 
 
 def _run_entry(path: Path) -> dict[str, Any]:
-    from powerkit.errors import PowerkitError
-
     try:
         return _entry_of(path, json.loads(path.read_text()))
     except json.JSONDecodeError as e:
@@ -86,8 +83,6 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
 def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
     """The report's numbers as a plain dict (what ``--format json`` prints)."""
     from powerkit.evaluate.aggregate import aggregate_seeds
-
-    from powerkit.errors import PowerkitError
 
     entries, skipped = [], []
     for path in find_results(dirs):
@@ -267,8 +262,6 @@ def checked_report(dirs: Iterable[Path]) -> dict[str, Any]:
     """``build_report``, refusing an empty one; files it skipped are warned about on stderr."""
     import sys
 
-    from powerkit.errors import PowerkitError
-
     dirs = list(dirs)
     report = build_report(dirs)
     for reason in report["skipped"]:
@@ -283,9 +276,6 @@ def checked_report(dirs: Iterable[Path]) -> dict[str, Any]:
 
 def write_report(dirs: Iterable[Path], out: Path) -> Path:
     """Write ``report.md``, ``report.json`` and the PNG plots into ``out``; returns report.md."""
-    from powerkit.errors import PowerkitError
-
-    dirs = list(dirs)
     report = checked_report(dirs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

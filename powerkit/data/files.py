@@ -18,7 +18,7 @@ def load_dataset(params: FileDatasetParams, ctx) -> Transitions:
     if data.obs_dim != ctx.env.obs_dim:
         raise PowerkitError(f"dataset.params.path: {params.path} has obs_dim {data.obs_dim}, "
                             f"{ctx.env.env_id} has {ctx.env.obs_dim}")
-    check_actions(data, ctx.env.action_spec, f"dataset.params.path: {params.path}")
+    _check_actions(data, ctx.env.action_spec, f"dataset.params.path: {params.path}")
     for key in ("obs", "action", "reward", "next_obs", "start_obs"):
         values = getattr(data, key)
         if np.issubdtype(values.dtype, np.floating) and not np.isfinite(values).all():
@@ -28,7 +28,7 @@ def load_dataset(params: FileDatasetParams, ctx) -> Transitions:
     return data
 
 
-def check_actions(data: Transitions, spec: ActionSpec, where: str) -> None:
+def _check_actions(data: Transitions, spec: ActionSpec, where: str) -> None:
     """The file's actions must be what the env takes: a world model trained on one-hot
     features of out-of-range indices (all zeros) would learn from nothing, silently."""
     action = data.action
