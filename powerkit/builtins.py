@@ -1,48 +1,55 @@
 """Registers powerkit's built-in components, through the same hook third parties use.
 
-Factories are ``"module:attribute"`` strings so that listing and validating manifests
-never imports JAX; the module is imported only when a run builds the component.
+Factories are ``"module:attribute"`` strings and params models live in light modules
+beside their components (``*/params.py``), so listing and validating manifests never
+imports JAX; a component's module is imported only when a run builds it.
 """
 
 from __future__ import annotations
 
-from powerkit import config
+from powerkit.agents.ppo.params import RecurrentPPOParams
+from powerkit.config import NoParams
+from powerkit.data.params import CuratedDatasetParams, FileDatasetParams
+from powerkit.envs.params import GymnaxEnvParams
+from powerkit.evaluate.params import RealEnvEvalParams
 from powerkit.hookspecs import hookimpl
+from powerkit.samplers import params as sampler_params
+from powerkit.worldmodels.params import MLPWorldModelParams
 
 
 @hookimpl
 def powerkit_register(registry) -> None:
     registry.add(
-        "env", "gymnax", params=config.GymnaxEnvParams,
+        "env", "gymnax", params=GymnaxEnvParams,
         factory="powerkit.envs.gymnax_env:make_env",
         description="A gymnax environment (the real env: curation and evaluation only).",
     )
+    for env_id, rule in [("CartPole-v1", "cartpole_rule"), ("Acrobot-v1", "acrobot_rule"),
+                         ("MountainCar-v0", "mountain_car_rule"), ("Pendulum-v1", "never_rule")]:
+        registry.add("termination", env_id, params=NoParams, factory=f"powerkit.envs.termination:{rule}",
+                     description=f"{env_id}'s own termination rule on (predicted) observations.")
     registry.add(
-        "dataset", "curated", params=config.CuratedDatasetParams,
+        "dataset", "curated", params=CuratedDatasetParams,
         factory="powerkit.data.curation:curate_dataset",
         description="PPO checkpoints in the real env, episodes from each (paper §4.1).",
     )
     registry.add(
-        "dataset", "file", params=config.FileDatasetParams,
+        "dataset", "file", params=FileDatasetParams,
         factory="powerkit.data.files:load_dataset",
         description="A dataset .npz written by powerkit.",
     )
     registry.add(
-        "world_model", "mlp", params=config.MLPWorldModelParams,
-        factory="powerkit.worldmodels.train:train_mlp_ensemble",
+        "world_model", "mlp", params=MLPWorldModelParams,
+        factory="powerkit.worldmodels.mlp:make_mlp_world_model",
         description="An ensemble of MLPs predicting Δobs and reward, trained vmapped over members.",
     )
-    registry.add(
-        "sampler", "dr", params=config.DRParams,
-        factory="powerkit.samplers.dr:make_dr",
-        description="Domain randomisation: a uniformly random member per episode.",
-    )
     for name, params, factory, description in [
-        ("wm", config.WMSamplerParams, "wm:make_wm", "One member for the whole run (single world-model baseline)."),
-        ("dr_step", config.DRStepParams, "dr:make_dr_step", "A uniformly random member at every step."),
-        ("dr_prob", config.DRProbParams, "dr:make_dr_prob", "Resample the member with probability p at every step."),
-        ("plr", config.PLRParams, "plr:make_plr", "Prioritized Level Replay over members, L1 value loss."),
-        ("plr_pvl", config.PLRPVLParams, "plr:make_plr", "Prioritized Level Replay, positive value loss (eq. 5)."),
+        ("dr", sampler_params.DRParams, "dr:make_dr", "Domain randomisation: a uniformly random member per episode."),
+        ("wm", sampler_params.WMSamplerParams, "wm:make_wm", "One member for the whole run (single world-model baseline)."),
+        ("dr_step", sampler_params.DRStepParams, "dr:make_dr_step", "A uniformly random member at every step."),
+        ("dr_prob", sampler_params.DRProbParams, "dr:make_dr_prob", "Resample the member with probability p at every step."),
+        ("plr", sampler_params.PLRParams, "plr:make_plr", "Prioritized Level Replay over members, L1 value loss."),
+        ("plr_pvl", sampler_params.PLRPVLParams, "plr:make_plr", "Prioritized Level Replay, positive value loss (eq. 5)."),
     ]:
         registry.add("sampler", name, params=params, factory=f"powerkit.samplers.{factory}", description=description)
     for name, description in [
@@ -50,15 +57,20 @@ def powerkit_register(registry) -> None:
         ("positive_value_loss", "Mean max(GAE advantage, 0) over the steps in a level (eq. 5)."),
         ("max_mc", "Robust PLR's MaxMC: the best episode return finished in a level so far minus V(s_t), averaged over its steps (a level with no finished episode yet: its best return-to-go this rollout)."),
     ]:
-        registry.add("score", name, params=config.ScoreParams,
+        registry.add("score", name, params=sampler_params.ScoreParams,
                      factory=f"powerkit.samplers.scores:make_{name}", description=description)
+    registry.add("network", "mlp", params=NoParams, factory="powerkit.agents.ppo.networks:FeedForwardActorCritic",
+                 description="Feed-forward actor-critic: two dense layers each for policy and value.")
+    registry.add("network", "gru", params=NoParams, factory="powerkit.agents.ppo.networks:RecurrentActorCritic",
+                 description="Recurrent actor-critic: dense, GRU (reset at episode starts), dense heads.")
     registry.add(
-        "agent", "ppo_rnn", params=config.RecurrentPPOParams,
-        factory="powerkit.agents.ppo.power:train_power_agent",
+        "agent", "ppo_rnn", params=RecurrentPPOParams,
+        factory="powerkit.agents.ppo.agent:make_ppo_agent",
+        requires={"dataset", "world_models", "sampler"},
         description="PPO with a GRU actor-critic, trained inside the world-model ensemble.",
     )
     registry.add(
-        "evaluate", "real_env", params=config.RealEnvEvalParams,
+        "evaluate", "real_env", params=RealEnvEvalParams,
         factory="powerkit.evaluate.real_env:evaluate_real_env",
         description="Zero-shot evaluation in the real env, against a random policy.",
     )

@@ -21,31 +21,42 @@ from powerkit import __version__
 DEFAULT_CACHE = Path("runs") / ".cache"
 SUBSAMPLE_KEYS = ("ratio", "subsample_seed")  # dataset params that only pick a subsample
 NOT_THE_DATA_KEYS = ("save_to",)  # dataset params that change where a copy goes, not the data
-STAGE_FILES = {
-    "dataset": ("dataset.npz",),
-    "world_models": ("ensemble.msgpack", "ensemble_holdout.msgpack", "world_models.json"),
-}
 
 
-def stage_keys(data: dict) -> dict[str, str]:
-    """Cache keys of the cacheable stages for a resolved manifest ``data``."""
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
-    def digest(obj) -> str:
-        return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
-    # The dataset entry is the full dataset; the ratio picks the world models' part of it.
+def dataset_key(data: dict, version: int = 1) -> str:
+    """The full dataset's key (the ratio picks the world models' part of it later)."""
     full = dict(data["dataset"])
     full["params"] = {k: _with_file_content(v) for k, v in dict(full.get("params") or {}).items()
                       if k not in SUBSAMPLE_KEYS + NOT_THE_DATA_KEYS}
-    dataset = digest({"powerkit": __version__, "seed": data.get("seed", 0), "env": data["env"], "dataset": full})
+    key = {"powerkit": __version__, "seed": data.get("seed", 0), "env": data["env"], "dataset": full}
+    return _digest(key if version == 1 else {**key, "format": version})
+
+
+def world_models_key(data: dict, dataset: str, version: int = 1) -> str:
+    """The ensemble's key: its dataset's key, the subsample it trains on, its own section."""
     params = dict(data["dataset"].get("params") or {})
     ratio = params.get("ratio", 100)
     subsample = {} if ratio >= 100 else {"ratio": ratio, "subsample_seed": params.get("subsample_seed", 0)}
     world_model = dict(data["world_model"])
     ensemble = {k: v for k, v in dict(world_model.get("ensemble") or {}).items() if k != "routing"}
     world_model["ensemble"] = ensemble  # routing changes how envs step, not what is trained
-    return {"dataset": dataset,
-            "world_models": digest({"dataset": dataset, "subsample": subsample, "world_model": world_model})}
+    key = {"dataset": dataset, "subsample": subsample, "world_model": world_model}
+    return _digest(key if version == 1 else {**key, "format": version})
+
+
+def stage_keys(data: dict) -> dict[str, str]:
+    """Cache keys of the cacheable stages for a resolved manifest ``data`` (as the pipeline
+    computes them; a manifest without a world_model section has no world_models key)."""
+    from powerkit.stages import DatasetStage, WorldModelsStage
+
+    keys = {"dataset": dataset_key(data, DatasetStage.version)}
+    if data.get("world_model") is not None:
+        keys["world_models"] = world_models_key(data, keys["dataset"], WorldModelsStage.version)
+    return keys
 
 
 def _with_file_content(value):
@@ -73,19 +84,19 @@ class StageCache:
     def _entry(self, stage: str, key: str) -> Path:
         return self.root / stage / key
 
-    def restore(self, stage: str, key: str, run_dir: Path) -> bool:
+    def restore(self, stage: str, key: str, run_dir: Path, files: tuple[str, ...]) -> bool:
         """Copy a cached stage's files into ``run_dir``; False when there is no entry."""
         if self.root is None:
             return False
         entry = self._entry(stage, key)
         if not (entry / "complete").exists():
             return False
-        for name in STAGE_FILES[stage]:
+        for name in files:
             if (entry / name).exists():
                 shutil.copy2(entry / name, run_dir / name)
         return True
 
-    def store(self, stage: str, key: str, run_dir: Path) -> None:
+    def store(self, stage: str, key: str, run_dir: Path, files: tuple[str, ...]) -> None:
         if self.root is None:
             return
         entry = self._entry(stage, key)
@@ -94,7 +105,7 @@ class StageCache:
         entry.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix=f".{key}."))
         try:
-            for name in STAGE_FILES[stage]:
+            for name in files:
                 if (run_dir / name).exists():
                     shutil.copy2(run_dir / name, tmp / name)
             (tmp / "complete").write_text(str(run_dir) + "\n")

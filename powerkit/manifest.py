@@ -127,8 +127,10 @@ class Manifest(BaseModel):
     seed: int = Field(0, description="Root PRNG seed of the run.")
     env: StageSpec
     dataset: StageSpec
-    world_model: WorldModelStage
-    sampler: StageSpec
+    world_model: WorldModelStage | None = Field(
+        None, description="The world-model ensemble; needed by agents that train in world models.")
+    sampler: StageSpec | None = Field(
+        None, description="The level sampler choosing members; needed by agents that train in world models.")
     agent: AgentStage
     evaluate: EvaluateStage
     sweep: dict[str, list[Any]] | None = Field(
@@ -150,10 +152,11 @@ class Manifest(BaseModel):
     def cross_stage_problems(self) -> list[tuple[Loc, str]]:
         """Rules that span stages (each reported at the path a user would change)."""
         problems = []
-        if "early_stopping" in self.agent.model_fields_set and self.world_model.ensemble.holdout == 0:
+        holdout = self.world_model.ensemble.holdout if self.world_model is not None else 0
+        if "early_stopping" in self.agent.model_fields_set and holdout == 0:
             problems.append((("agent", "early_stopping"),
                              "needs hold-out members: set world_model.ensemble.holdout > 0"))
-        if self.world_model.ensemble.holdout > 0 and self.evaluate.seeds > 1:
+        if holdout > 0 and self.evaluate.seeds > 1:
             problems.append((("evaluate", "seeds"),
                              "hold-out early stopping selects one checkpoint per run and is not "
                              "available with several seeds yet: use seeds: 1, or holdout: 0"))
@@ -188,6 +191,12 @@ class ResolvedManifest:
     components: dict[str, Component]
     data: dict[str, Any]
     source: Path | None = None
+    warnings: tuple[str, ...] = ()  # problems that do not stop a run (a section the agent ignores)
+
+    @property
+    def requires(self) -> frozenset[str]:
+        """What the manifest's agent needs from the pipeline (``registry.add(..., requires=)``)."""
+        return self.components["agent"].requires
 
     def params_of(self, stage: str) -> BaseModel:
         """The validated params instance of ``stage`` (e.g. ``"agent"``)."""
@@ -337,19 +346,44 @@ def validate_manifest(
         if not isinstance(raw, Mapping):
             continue
         try:
-            params[stage] = component.params.model_validate(raw)
+            # The context lets a params model look names up (a score, a network) in this registry.
+            params[stage] = component.params.model_validate(raw, context={"registry": registry})
         except ValidationError as e:
             problems += [(loc, _other_plugins_param(registry, kind, component, stage, loc, message))
                          for loc, message in _pydantic_problems(e, (stage, "params"), component.params)]
 
+    warnings: list[str] = []
     if manifest is not None:
         problems += manifest.cross_stage_problems()
+        if "agent" in components:
+            agent_problems, warnings = _requires_problems(manifest, components["agent"])
+            problems += agent_problems
     if problems or manifest is None:
         raise ManifestError(_sorted_problems(problems))
     return ResolvedManifest(
         manifest=manifest, params=params, components=components,
-        data=_plain(data), source=source,
+        data=_plain(data), source=source, warnings=tuple(warnings),
     )
+
+
+# Optional manifest sections, and what an agent must require to use each.
+OPTIONAL_SECTIONS = {"world_model": ("world_models", "an ensemble to train in, e.g. {plugin: mlp}"),
+                     "sampler": ("sampler", "which member each episode runs in, e.g. {plugin: dr}")}
+
+
+def _requires_problems(manifest: Manifest, agent: Component) -> tuple[list[tuple[Loc, str]], list[str]]:
+    """A section the agent needs but the manifest lacks is a problem; one it has but the
+    agent ignores is a warning (the run goes on without it)."""
+    problems, warnings = [], []
+    for section, (need, what) in OPTIONAL_SECTIONS.items():
+        present = getattr(manifest, section) is not None
+        if need in agent.requires and not present:
+            problems.append(((section,), f"agent '{agent.name}' trains in world models and needs a {section} "
+                                         f"section: {what}"))
+        elif present and need not in agent.requires:
+            warnings.append(f"{section}: agent '{agent.name}' does not use {need.replace('_', ' ')} "
+                            f"(it requires: {', '.join(sorted(agent.requires)) or 'nothing'}); the section is ignored")
+    return problems, warnings
 
 
 def _read_yaml(path: Path) -> DictConfig:

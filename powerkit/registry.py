@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import functools
 import importlib
+import inspect
 import importlib.metadata
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import pluggy
@@ -23,7 +24,12 @@ from pydantic import BaseModel
 from powerkit import hookspecs
 from powerkit.errors import PowerkitError
 
-KINDS = ("env", "dataset", "world_model", "sampler", "score", "agent", "evaluate")
+KINDS = ("env", "termination", "dataset", "world_model", "sampler", "score", "network", "agent", "evaluate")
+
+# What an agent may need the pipeline to provide (``registry.add("agent", ..., requires=...)``).
+AGENT_NEEDS = ("dataset", "world_models", "sampler", "real_env")
+# An agent registered without ``requires`` is a POWER agent: it trains in the world models.
+POWER_AGENT_NEEDS = frozenset({"dataset", "world_models", "sampler"})
 
 # Where an `add` made outside any plugin's hook (tests, notebooks) is attributed.
 UNKNOWN_DISTRIBUTION = "unknown"
@@ -99,6 +105,10 @@ class Component:
     distribution: str = UNKNOWN_DISTRIBUTION
     version: str = ""
     description: str = ""
+    # Agents only: the stages the pipeline must run for it (a subset of AGENT_NEEDS).
+    requires: frozenset[str] = frozenset()
+    # The registry this component was added to: factories that take ``registry`` get it.
+    registry: "Registry | None" = field(default=None, compare=False, repr=False)
 
     @property
     def source(self) -> str:
@@ -116,6 +126,27 @@ class Component:
                 f"cannot load {self.kind} '{self.name}' from distribution '{self.source}': "
                 f"factory '{self.factory}' failed to import: {type(e).__name__}: {e}"
             ) from e
+
+    def build(self, params: BaseModel | None = None) -> Any:
+        """Load the factory and call it with ``params`` (default: the params model's defaults).
+
+        A factory that declares a ``registry`` parameter also gets the registry this
+        component came from, so it looks up other components (a sampler's score) there and
+        not in a process-global one; factories written before that (``make(params)``) work as
+        they are.
+        """
+        factory = self.load()
+        params = self.params() if params is None else params
+        if _takes_registry(factory):
+            return factory(params, registry=self.registry)
+        return factory(params)
+
+
+def _takes_registry(factory: Callable[..., Any]) -> bool:
+    try:
+        return "registry" in inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # builtins and some C callables have no signature
+        return False
 
 
 class Registry:
@@ -146,9 +177,14 @@ class Registry:
         params: type[BaseModel],
         factory: str | Callable[..., Any],
         description: str = "",
+        requires: Iterable[str] | None = None,
     ) -> Component:
         """Register a component. ``factory`` is ``"module:attr"`` (preferred: imported lazily)
-        or a callable; ``params`` is the pydantic model that validates its manifest params."""
+        or a callable; ``params`` is the pydantic model that validates its manifest params.
+
+        ``requires`` (agents only) names what the agent needs from the pipeline, a subset of
+        ``dataset``, ``world_models``, ``sampler`` and ``real_env``; an agent registered
+        without it is a POWER agent (``dataset``, ``world_models``, ``sampler``)."""
         distribution, version = self._source
         where = _label(distribution, version)
         if kind not in KINDS:
@@ -171,6 +207,16 @@ class Registry:
                 )
         elif not callable(factory):
             raise PluginError(f"{where}: {kind} '{name}': factory must be a string or callable")
+        if requires is not None and kind != "agent":
+            raise PluginError(f"{where}: {kind} '{name}': only agents declare requires")
+        needs = POWER_AGENT_NEEDS if kind == "agent" and requires is None else frozenset(requires or ())
+        unknown = sorted(needs - set(AGENT_NEEDS))
+        if unknown:
+            raise PluginError(f"{where}: agent '{name}': unknown requires {unknown} "
+                              f"(choose from: {', '.join(AGENT_NEEDS)})")
+        if "sampler" in needs and "world_models" not in needs:
+            raise PluginError(f"{where}: agent '{name}': a sampler chooses world-model members, "
+                              "so requires with 'sampler' needs 'world_models' too")
         key = (kind, name)
         if key in self._components:
             other = self._components[key]
@@ -180,6 +226,7 @@ class Registry:
         component = Component(
             kind=kind, name=name, params=params, factory=factory,
             distribution=distribution, version=version, description=description,
+            requires=needs, registry=self,
         )
         self._components[key] = component
         if self._added is not None:

@@ -15,7 +15,9 @@ _CACHE = Path(os.environ.get("POWERKIT_TEST_JAX_CACHE", Path(tempfile.gettempdir
 
 
 def pytest_configure(config):
-    import powerkit  # noqa: F401  (sets XLA flags before JAX starts its backend)
+    from powerkit.xla import configure_xla
+
+    configure_xla()  # XLA flags before JAX starts its backend
 
     try:
         import jax

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from powerkit.config import FileDatasetParams
+from powerkit.data.params import FileDatasetParams
 from powerkit.data.transitions import Transitions
 from powerkit.envs.spaces import ActionSpec
 from powerkit.errors import PowerkitError
@@ -15,12 +15,12 @@ def load_dataset(params: FileDatasetParams, ctx) -> Transitions:
     if data.env_id and data.env_id != ctx.env.env_id:
         raise PowerkitError(f"dataset.params.path: {params.path} holds {data.env_id} data, but the "
                             f"manifest's env is {ctx.env.env_id}")
-    if data.obs_dim != ctx.env.obs_dim:
-        raise PowerkitError(f"dataset.params.path: {params.path} has obs_dim {data.obs_dim}, "
-                            f"{ctx.env.env_id} has {ctx.env.obs_dim}")
+    if data.obs_shape != tuple(ctx.env.obs_shape):
+        raise PowerkitError(f"dataset.params.path: {params.path} has observations of shape {list(data.obs_shape)}, "
+                            f"{ctx.env.env_id} has {list(ctx.env.obs_shape)}")
     _check_actions(data, ctx.env.action_spec, f"dataset.params.path: {params.path}")
     for key in ("obs", "action", "reward", "next_obs", "start_obs"):
-        values = getattr(data, key)
+        values = getattr(data, key)  # obs views gather from the frames: checked as the rows see them
         if np.issubdtype(values.dtype, np.floating) and not np.isfinite(values).all():
             bad = int((~np.isfinite(values)).any(axis=tuple(range(1, values.ndim))).sum())
             raise PowerkitError(f"dataset.params.path: {params.path}: '{key}' has {bad} rows with NaN or "

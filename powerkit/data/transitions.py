@@ -1,4 +1,15 @@
-"""The dataset container: transitions plus the episode start observations.
+"""The dataset container: transitions with their episode structure, every observation once.
+
+Observations live in one ``frames`` array, each distinct observation stored once; a row
+``(s, a, r, s')`` names its two frames by index (``obs_index``, ``next_index``), so in an
+episode ``s'`` of one row is ``s`` of the next without a copy. For vectors that halves the
+memory; for pixels (uint8 ``64x64x3`` frames, 12 KB each) it is what lets 10^6 transitions
+fit at all. Minibatches are gathered by index from the frames (``batch``), never by
+materialising ``obs`` and ``next_obs`` for the whole dataset.
+
+Each row also carries ``episode_id`` (one id per episode of a collecting env) and
+``timeout``: the episode did not end here by the env's own rule but was cut (a time limit,
+or the end of a collection window), so a learner bootstraps there.
 
 Stored as a plain ``.npz`` (``allow_pickle=False`` on load): a dataset is made once and
 reused, and a corrupt or foreign file is an error that names the file and the problem.
@@ -6,19 +17,22 @@ reused, and a corrupt or foreign file is an error that names the file and the pr
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from powerkit.errors import PowerkitError
 from powerkit.rundir import new_file_mode
 
-FORMAT_VERSION = 1
-ARRAY_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "start_obs")
+FORMAT_VERSION = 2
+ROW_KEYS = ("obs_index", "next_index", "action", "reward", "terminated", "timeout", "episode_id")
+ARRAY_KEYS = ("frames", *ROW_KEYS, "start_index")
+V1_ARRAY_KEYS = ("obs", "action", "reward", "next_obs", "terminated", "start_obs")
 
 
 def _action_array(action: np.ndarray) -> np.ndarray:
@@ -28,31 +42,121 @@ def _action_array(action: np.ndarray) -> np.ndarray:
     return action.astype(np.int32)
 
 
+def _frame_array(frames: np.ndarray) -> np.ndarray:
+    """Pixels stay uint8; anything else is float32."""
+    return frames if frames.dtype == np.uint8 else frames.astype(np.float32)
+
+
+class Batch(NamedTuple):
+    """Rows ``(s, a, r, s')`` as a world model trains on them (numpy or jax arrays)."""
+
+    obs: object  # [B, *obs_shape]
+    action: object  # [B] int or [B, action_dim] float
+    reward: object  # [B]
+    next_obs: object  # [B, *obs_shape]
+
+
 @dataclass(frozen=True)
 class Transitions:
-    """``(s, a, r, s', terminated)`` rows, shuffled at transition level, and start states."""
+    """Rows of ``(s, a, r, s', terminated, timeout, episode_id)`` over shared ``frames``."""
 
-    obs: np.ndarray  # [N, obs_dim] float32
+    frames: np.ndarray  # [F, *obs_shape] float32 vectors or uint8 pixels, each observation once
+    obs_index: np.ndarray  # [N] int64: the frame of s
+    next_index: np.ndarray  # [N] int64: the frame of s'
     action: np.ndarray  # [N] int32 (discrete) or [N, action_dim] float32 (continuous)
     reward: np.ndarray  # [N] float32
-    next_obs: np.ndarray  # [N, obs_dim] float32
-    terminated: np.ndarray  # [N] bool — true termination, not a time limit
-    start_obs: np.ndarray  # [S, obs_dim] float32 — observations at episode starts
+    terminated: np.ndarray  # [N] bool — the episode ended by the env's own rule
+    timeout: np.ndarray  # [N] bool — the episode was cut here (time limit, end of collection)
+    episode_id: np.ndarray  # [N] int64
+    start_index: np.ndarray  # [S] int64: frames where episodes start (reset states)
     env_id: str = ""
     source: str = ""
     behavior_returns: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        n = len(self.obs)
-        for key in ("action", "reward", "next_obs", "terminated"):
+        n = len(self.obs_index)
+        for key in ROW_KEYS[1:]:
             if len(getattr(self, key)) != n:
                 raise PowerkitError(f"dataset: '{key}' has {len(getattr(self, key))} rows, 'obs' has {n}")
-        if self.obs.ndim != 2 or self.next_obs.shape != self.obs.shape:
-            raise PowerkitError(f"dataset: 'obs' and 'next_obs' must both be [N, obs_dim], got "
-                                f"{self.obs.shape} and {self.next_obs.shape}")
-        if self.start_obs.ndim != 2 or self.start_obs.shape[1] != self.obs.shape[1] or len(self.start_obs) == 0:
-            raise PowerkitError(f"dataset: 'start_obs' must be a non-empty [S, {self.obs.shape[1]}] array, "
-                                f"got {self.start_obs.shape}")
+        if self.frames.ndim < 2:
+            raise PowerkitError(f"dataset: observations must be [N, *obs_shape], got shape {self.frames.shape}")
+        if len(self.start_index) == 0:
+            raise PowerkitError("dataset: no episode start states ('start_obs' is empty)")
+        f = len(self.frames)
+        for key in ("obs_index", "next_index", "start_index"):
+            idx = getattr(self, key)
+            if len(idx) and (idx.min() < 0 or idx.max() >= f):
+                raise PowerkitError(f"dataset: '{key}' points outside the {f} stored observations")
+
+    @classmethod
+    def from_arrays(
+        cls,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        start_obs: np.ndarray,
+        timeout: np.ndarray | None = None,
+        episode_id: np.ndarray | None = None,
+        **meta,
+    ) -> "Transitions":
+        """From separate ``obs`` and ``next_obs`` arrays (each row's own copy): how files of
+        other formats, and tests, hand over data. ``timeout`` defaults to none; ``episode_id``
+        to one id per row (episode structure unknown)."""
+        obs, next_obs, start_obs = (np.asarray(x) for x in (obs, next_obs, start_obs))
+        n = len(obs)
+        if len(next_obs) != n:
+            raise PowerkitError(f"dataset: 'next_obs' has {len(next_obs)} rows, 'obs' has {n}")
+        if obs.ndim < 2 or next_obs.shape != obs.shape:
+            raise PowerkitError(f"dataset: 'obs' and 'next_obs' must both be [N, *obs_shape], got "
+                                f"{obs.shape} and {next_obs.shape}")
+        if start_obs.ndim != obs.ndim or start_obs.shape[1:] != obs.shape[1:] or len(start_obs) == 0:
+            raise PowerkitError(f"dataset: 'start_obs' must be a non-empty [S, {', '.join(map(str, obs.shape[1:]))}] "
+                                f"array, got {start_obs.shape}")
+        frames = _frame_array(np.concatenate([obs, next_obs, start_obs]))
+        rows = np.arange(n, dtype=np.int64)
+        return cls(
+            frames=frames, obs_index=rows, next_index=rows + n,
+            action=_action_array(np.asarray(action)), reward=np.asarray(reward, np.float32),
+            terminated=np.asarray(terminated, bool),
+            timeout=np.zeros(n, bool) if timeout is None else np.asarray(timeout, bool),
+            episode_id=rows.copy() if episode_id is None else np.asarray(episode_id, np.int64),
+            start_index=np.arange(2 * n, 2 * n + len(start_obs), dtype=np.int64), **meta,
+        )
+
+    # --- views -------------------------------------------------------------------------
+
+    @property
+    def obs(self) -> np.ndarray:
+        return self.frames[self.obs_index]
+
+    @property
+    def next_obs(self) -> np.ndarray:
+        return self.frames[self.next_index]
+
+    @property
+    def start_obs(self) -> np.ndarray:
+        return self.frames[self.start_index]
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        return tuple(int(d) for d in self.frames.shape[1:])
+
+    def __len__(self) -> int:
+        return len(self.obs_index)
+
+    def batch(self, idx: np.ndarray) -> Batch:
+        """Rows ``idx``, gathered from the frames."""
+        return Batch(self.frames[self.obs_index[idx]], self.action[idx], self.reward[idx],
+                     self.frames[self.next_index[idx]])
+
+    def rows(self, idx: np.ndarray, source: str | None = None) -> "Transitions":
+        """The rows ``idx`` over the same frames (no observation is copied)."""
+        return dataclasses.replace(
+            self, **{k: getattr(self, k)[idx] for k in ROW_KEYS},
+            **({"source": source} if source is not None else {}),
+        )
 
     def subsample(self, percent: float, seed: int) -> "Transitions":
         """``percent`` % of the rows, chosen at transition level by a fixed seed.
@@ -64,18 +168,9 @@ class Transitions:
             return self
         n = max(1, int(round(len(self) * percent / 100)))
         idx = np.sort(np.random.default_rng(seed).permutation(len(self))[:n])
-        return dataclasses.replace(
-            self, obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
-            next_obs=self.next_obs[idx], terminated=self.terminated[idx],
-            source=f"{self.source} ({percent:g}% of {len(self)} transitions, seed {seed})",
-        )
+        return self.rows(idx, source=f"{self.source} ({percent:g}% of {len(self)} transitions, seed {seed})")
 
-    def __len__(self) -> int:
-        return len(self.obs)
-
-    @property
-    def obs_dim(self) -> int:
-        return int(self.obs.shape[1])
+    # --- files -------------------------------------------------------------------------
 
     def save(self, path: str | Path) -> Path:
         """Write atomically (temp file, then rename) so a crash never leaves half a dataset."""
@@ -116,24 +211,45 @@ class Transitions:
                 contents = {k: data[k] for k in data.files}
         except Exception as exc:  # zipfile/numpy raise many types for a corrupt file
             raise PowerkitError(f"dataset file {path}: not a readable .npz ({type(exc).__name__}: {exc})") from exc
-        missing = [k for k in ARRAY_KEYS if k not in contents]
-        if missing:
-            raise PowerkitError(f"dataset file {path}: missing arrays {missing} (expected {list(ARRAY_KEYS)})")
-        version = int(contents.get("format_version", FORMAT_VERSION))
+        version = int(contents.get("format_version", 1))
         if version > FORMAT_VERSION:
             raise PowerkitError(f"dataset file {path}: format version {version} is newer than this "
                                 f"powerkit reads ({FORMAT_VERSION}); upgrade powerkit")
+        expected = V1_ARRAY_KEYS if version == 1 else ARRAY_KEYS
+        missing = [k for k in expected if k not in contents]
+        if missing:
+            raise PowerkitError(f"dataset file {path}: missing arrays {missing} (expected {list(expected)})")
+        meta = dict(env_id=str(contents.get("env_id", "")), source=str(contents.get("source", str(path))),
+                    behavior_returns=[float(x) for x in contents.get("behavior_returns", [])])
         try:
+            if version == 1:  # obs and next_obs stored apart, no episode structure
+                return cls.from_arrays(
+                    contents["obs"], contents["action"], contents["reward"], contents["next_obs"],
+                    contents["terminated"], contents["start_obs"], **meta)
             return cls(
-                obs=contents["obs"].astype(np.float32),
-                action=_action_array(contents["action"]),
-                reward=contents["reward"].astype(np.float32),
-                next_obs=contents["next_obs"].astype(np.float32),
-                terminated=contents["terminated"].astype(bool),
-                start_obs=contents["start_obs"].astype(np.float32),
-                env_id=str(contents.get("env_id", "")),
-                source=str(contents.get("source", str(path))),
-                behavior_returns=[float(x) for x in contents.get("behavior_returns", [])],
+                frames=_frame_array(contents["frames"]),
+                **{k: contents[k].astype(np.int64) for k in ("obs_index", "next_index", "episode_id", "start_index")},
+                action=_action_array(contents["action"]), reward=contents["reward"].astype(np.float32),
+                terminated=contents["terminated"].astype(bool), timeout=contents["timeout"].astype(bool),
+                **meta,
             )
         except PowerkitError as exc:
             raise PowerkitError(f"dataset file {path}: {exc}") from exc
+
+
+def frames_once(obs: np.ndarray, next_obs: np.ndarray, links: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``frames, obs_index, next_index`` for rows in collection order where ``links[r]``
+    says that row ``r``'s ``s'`` is row ``r + 1``'s ``s`` (same env, episode not ended):
+    such a ``s'`` is not stored again. A link whose two observations differ is dropped."""
+    n = len(obs)
+    links = np.asarray(links, bool).copy()
+    links[-1:] = False
+    linked = np.flatnonzero(links)
+    same = np.all((next_obs[linked] == obs[linked + 1]).reshape(len(linked), -1), axis=1)
+    links[linked[~same]] = False
+    own = np.flatnonzero(~links)  # rows whose s' is a frame of its own
+    frames = np.concatenate([obs, next_obs[own]])
+    obs_index = np.arange(n, dtype=np.int64)
+    next_index = obs_index + 1
+    next_index[own] = n + np.arange(len(own), dtype=np.int64)
+    return frames, obs_index, next_index

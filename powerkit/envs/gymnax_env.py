@@ -4,25 +4,27 @@ the POWER agent (that happens in the world models)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib.metadata import version
 from typing import Any
 
 import gymnax
 import jax
 
-from powerkit.config import GymnaxEnvParams
+from powerkit.envs.base import TerminationFn
+from powerkit.envs.params import GymnaxEnvParams
 from powerkit.envs.spaces import ActionSpec, ObsScale
-from powerkit.envs.termination import TerminationFn, termination_fn_for
+from powerkit.envs.termination import termination_for
 from powerkit.errors import PowerkitError
 
 
 @dataclass(frozen=True)
-class RealEnv:
-    """A gymnax env plus what the rest of the pipeline needs to know about it."""
+class GymnaxEnv:
+    """A gymnax env plus what the rest of the pipeline needs to know about it (an ``Env``)."""
 
     env_id: str
     env: Any
     env_params: Any
-    obs_dim: int
+    obs_shape: tuple[int, ...]
     action_spec: ActionSpec
     obs_scale: ObsScale
     max_steps: int
@@ -40,9 +42,13 @@ class RealEnv:
     def action_space(self, params=None):
         return self.env.action_space(self.env_params)
 
+    def describe(self) -> dict[str, Any]:
+        return {"env_id": self.env_id, "library": "gymnax", "version": version("gymnax")}
 
-def make_env(params: GymnaxEnvParams) -> RealEnv:
-    """Build the real env named by ``params.env_id``."""
+
+def make_env(params: GymnaxEnvParams, registry=None) -> GymnaxEnv:
+    """Build the real env named by ``params.env_id``; its termination rule comes from the
+    ``termination`` component of the same name in ``registry``."""
     try:
         env, env_params = gymnax.make(params.env_id)
     except (ValueError, KeyError) as exc:
@@ -50,14 +56,13 @@ def make_env(params: GymnaxEnvParams) -> RealEnv:
             f"env.params.env_id: gymnax has no environment {params.env_id!r} "
             f"(available: {', '.join(gymnax.registered_envs)})"
         ) from exc
-    obs_shape = env.observation_space(env_params).shape
-    return RealEnv(
+    return GymnaxEnv(
         env_id=params.env_id,
         env=env,
         env_params=env_params,
-        obs_dim=int(obs_shape[0]),
+        obs_shape=tuple(int(d) for d in env.observation_space(env_params).shape),
         action_spec=ActionSpec.from_gymnax(env.action_space(env_params)),
         obs_scale=ObsScale.from_gymnax(env.observation_space(env_params)),
         max_steps=int(env_params.max_steps_in_episode),
-        termination_fn=termination_fn_for(params.env_id),
+        termination_fn=termination_for(params.env_id, registry),
     )

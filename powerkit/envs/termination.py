@@ -3,16 +3,17 @@
 The world model never learns termination where the env's rule is known: a rule evaluated
 on the predicted next observation is exact where the prediction is, and a time limit is a
 step counter, never a prediction.
+
+Each rule is a ``termination`` component named by the env id it belongs to (registered in
+``builtins.py``; a plugin adds one for another env the same way), built with no params.
 """
 
 from __future__ import annotations
 
-from typing import Callable
-
 import jax
 import jax.numpy as jnp
 
-TerminationFn = Callable[[jax.Array], jax.Array]
+from powerkit.envs.base import TerminationFn
 
 
 def cartpole_terminated(obs: jax.Array) -> jax.Array:
@@ -42,14 +43,28 @@ def never_terminates(obs: jax.Array) -> jax.Array:
     return jnp.zeros(obs.shape[:-1], bool)
 
 
-TERMINATION_FNS: dict[str, TerminationFn] = {
-    "Pendulum-v1": never_terminates,
-    "CartPole-v1": cartpole_terminated,
-    "Acrobot-v1": acrobot_terminated,
-    "MountainCar-v0": mountain_car_terminated,
-}
+def cartpole_rule(params=None) -> TerminationFn:
+    return cartpole_terminated
 
 
-def termination_fn_for(env_id: str) -> TerminationFn | None:
-    """The known termination function of ``env_id``, or None if it has none registered."""
-    return TERMINATION_FNS.get(env_id)
+def acrobot_rule(params=None) -> TerminationFn:
+    return acrobot_terminated
+
+
+def mountain_car_rule(params=None) -> TerminationFn:
+    return mountain_car_terminated
+
+
+def never_rule(params=None) -> TerminationFn:
+    return never_terminates
+
+
+def termination_for(env_id: str, registry=None) -> TerminationFn | None:
+    """The registered termination rule of ``env_id``, or None if nobody registered one."""
+    if registry is None:
+        from powerkit.registry import get_registry
+
+        registry = get_registry()
+    if env_id not in registry.names("termination"):
+        return None
+    return registry.get("termination", env_id).build()

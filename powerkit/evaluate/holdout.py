@@ -15,43 +15,28 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from powerkit.evaluate.real_env import network_policy
+from powerkit.agents.policy import Policy
+from powerkit.evaluate.episodes import run_episodes
 from powerkit.manifest import EarlyStoppingSpec
-from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
+from powerkit.worldmodels.env import WorldModelEnv
 
 
-def model_episodes(env: WorldModelEnv, params: WorldModelEnvParams, policy, carry, key, member, episodes: int):
-    """Returns of ``episodes`` whole episodes in one ``member`` (no level changes)."""
-    k_reset, k_run = jax.random.split(key)
-    obs, state = jax.vmap(env.reset_to_member, (0, None, None))(jax.random.split(k_reset, episodes), member, params)
-
-    def step(c, key):
-        obs, state, carry, alive, ret = c
-        k_act, k_env = jax.random.split(key)
-        action, carry = policy(carry, obs, k_act)
-        obs, state, reward, terminated, truncated, _ = jax.vmap(env.step, (0, 0, 0, None))(
-            jax.random.split(k_env, episodes), state, action, params
-        )
-        ret = ret + reward * alive
-        alive = alive * (1.0 - (terminated | truncated))
-        return (obs, state, carry, alive, ret), None
-
-    init = (obs, state, carry, jnp.ones(episodes), jnp.zeros(episodes))
-    (_, _, _, _, ret), _ = jax.lax.scan(step, init, jax.random.split(k_run, env.max_steps))
-    return ret
-
-
-def make_holdout_evaluator(env: WorldModelEnv, network, episodes: int) -> Callable[[Any, jax.Array], jax.Array]:
-    """Jitted ``(agent_params, key) -> [K]`` mean return in each hold-out member."""
+def make_holdout_evaluator(env: WorldModelEnv, policy: Policy, episodes: int) -> Callable[[Any, jax.Array], jax.Array]:
+    """Jitted ``(agent_params, key) -> [K]``: mean return of ``episodes`` whole episodes in
+    each of the env's K members (no level changes), acting deterministically."""
     params = env.default_params
-    k = env.num_members
+
+    def in_member(agent_params, member, key):
+        reset = jax.vmap(env.reset_to_member, (0, None, None))
+        step = jax.vmap(env.step, (0, 0, 0, None))
+        returns, _ = run_episodes(lambda keys: reset(keys, member, params),
+                                  lambda keys, state, action: step(keys, state, action, params),
+                                  env.action_spec, env.max_steps, policy, agent_params, key, episodes, True)
+        return returns
 
     def evaluate(agent_params, key):
-        policy = network_policy(network, agent_params, deterministic=True)
-        carry = network.initial_hidden(episodes)
-        per_member = jax.vmap(lambda m, key: model_episodes(env, params, policy, carry, key, m, episodes))(
-            jnp.arange(k), jax.random.split(key, k)
-        )
+        k = env.num_members
+        per_member = jax.vmap(lambda m, key: in_member(agent_params, m, key))(jnp.arange(k), jax.random.split(key, k))
         return per_member.mean(-1)
 
     return jax.jit(evaluate)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from powerkit.config import DRParams, DRProbParams, DRStepParams
+from powerkit.samplers.params import DRParams, DRProbParams, DRStepParams
 from powerkit.samplers.base import (
     Sampler, ignore_scores, keep_level, uniform_init, uniform_sample, uniform_weights,
 )

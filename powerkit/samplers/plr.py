@@ -16,7 +16,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from powerkit.config import PLRParams
+from powerkit.samplers.params import PLRParams
 from powerkit.samplers.base import LevelScores, Sampler, keep_level
 
 
@@ -67,11 +67,13 @@ def should_replay(state: PLRState, params: PLRParams, coin: jax.Array) -> jax.Ar
     return (seen >= needed) & ((coin < params.replay_prob) | (seen == m))
 
 
-def make_plr(params: PLRParams) -> Sampler:
-    from powerkit.registry import get_registry
+def make_plr(params: PLRParams, registry=None) -> Sampler:
+    """`plr` and `plr_pvl` (which differ by their default score)."""
+    if registry is None:
+        from powerkit.registry import get_registry
 
-    score_component = get_registry().get("score", params.score)
-    score_fn = score_component.load()(score_component.params())
+        registry = get_registry()
+    score_fn = registry.get("score", params.score).build()
 
     def init(key, num_levels):
         del key

@@ -7,13 +7,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from powerkit.config import WMSamplerParams
+from powerkit.samplers.params import WMSamplerParams
 from powerkit.samplers.base import Sampler, ignore_scores, keep_level
 
 
 class WMState(NamedTuple):
     member: jax.Array
-    num_levels_marker: jax.Array  # [num_levels] zeros: carries the level count in its shape
+    weights: jax.Array  # [num_levels] one-hot of member: what `weights` logs
 
 
 def make_wm(params: WMSamplerParams) -> Sampler:
@@ -25,12 +25,12 @@ def make_wm(params: WMSamplerParams) -> Sampler:
 
             raise PowerkitError(f"sampler.params.member: {fixed} is not a member of a {num_levels}-member ensemble")
         member = jnp.asarray(fixed, jnp.int32) if fixed is not None else jax.random.randint(key, (), 0, num_levels)
-        return WMState(member, jnp.zeros(num_levels))
+        return WMState(member, jax.nn.one_hot(member, num_levels))
 
     def sample(state, key):
         return state.member, state
 
     def weights(state):
-        return jax.nn.one_hot(state.member, state.num_levels_marker.shape[0])
+        return state.weights
 
     return Sampler(init=init, sample=sample, step_level=keep_level, update=ignore_scores, weights=weights)

@@ -16,17 +16,18 @@ import jax
 import jax.numpy as jnp
 
 from powerkit.agents.ppo.batch_env import RolloutSummary
+from powerkit.envs.base import TerminationFn
 from powerkit.envs.spaces import ObsScale
-from powerkit.envs.termination import TerminationFn
 from powerkit.errors import PowerkitError
 from powerkit.samplers.base import LevelScores, Sampler
-from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, num_members, predict_member
-from powerkit.worldmodels.routing import group_capacity, predict_gathered, predict_routed
+from powerkit.samplers.scores import as_score
+from powerkit.worldmodels.member import WorldModelMember, num_members, predict_gathered, predict_member
+from powerkit.worldmodels.routing import group_capacity
 
 
 class WorldModelEnvParams(NamedTuple):
-    ensemble: EnsembleParams
-    start_obs: jax.Array  # [S, obs_dim] episode starts from the dataset
+    ensemble: Any  # the members' params, stacked
+    start_obs: jax.Array  # [S, *obs_shape] episode starts from the dataset
 
 
 class WorldModelState(NamedTuple):
@@ -40,7 +41,7 @@ class WorldModelEnv:
 
     def __init__(
         self,
-        spec: MLPSpec,
+        member: WorldModelMember,
         params: WorldModelEnvParams,
         termination_fn: TerminationFn | None,
         max_steps: int,
@@ -50,7 +51,8 @@ class WorldModelEnv:
         if termination_fn is None:
             raise PowerkitError("world_model: this env has no known termination function and a learned "
                                 "termination head is not available yet")
-        self.spec = spec
+        self.member = member
+        self.action_spec = member.action
         self._params = params
         self.termination_fn = termination_fn
         self.max_steps = max_steps
@@ -82,19 +84,20 @@ class WorldModelEnv:
 
     def step(self, key, state: WorldModelState, action, params=None):
         params = self._params if params is None else params
-        next_obs, reward = predict_member(self.spec, params.ensemble, state.member, state.obs, action)
+        next_obs, reward = predict_member(self.member, params.ensemble, state.member, state.obs, action)
         return self._finish(key, state, next_obs, reward, params)
 
     def step_batch(self, keys, states: WorldModelState, actions, params=None, capacity: int | None = None):
-        """``step`` for a batch of envs, routing observations to member weights (see routing.py).
-
-        ``capacity=None`` uses the gather path (each env fetches its member's weights).
+        """``step`` for a batch of envs: routing observations to member weights where the
+        member offers it (``predict_routed``, see routing.py) and ``capacity`` is given, else
+        the gather path (each env fetches its member's weights).
         """
         params = self._params if params is None else params
-        if capacity is None:
-            next_obs, reward = predict_gathered(self.spec, params.ensemble, states.member, states.obs, actions)
+        routed = getattr(self.member, "predict_routed", None)
+        if capacity is None or routed is None:
+            next_obs, reward = predict_gathered(self.member, params.ensemble, states.member, states.obs, actions)
         else:
-            next_obs, reward = predict_routed(self.spec, params.ensemble, states.member, states.obs, actions, capacity)
+            next_obs, reward = routed(params.ensemble, states.member, states.obs, actions, capacity)
         return jax.vmap(self._finish, (0, 0, 0, 0, None))(keys, states, next_obs, reward, params)
 
     def _finish(self, key, state, next_obs, reward, params):
@@ -122,20 +125,24 @@ def step_levels(sampler: Sampler, sampler_state, key, levels):
 class EnsembleEnvState(NamedTuple):
     env: WorldModelState  # batched [N]
     sampler: Any
-    params: WorldModelEnvParams  # carried, not closed over: weights stay program arguments
-    best_return: jax.Array  # [M] highest episode return finished in each member so far (MaxMC)
+    score: Any  # the sampler's score's own state (MaxMC's best returns per level), or ()
 
 
 class EnsembleBatchEnv:
-    """``num_envs`` world-model envs whose members a level sampler chooses (a ``BatchEnv``)."""
+    """``num_envs`` world-model envs whose members a level sampler chooses (a ``BatchEnv``).
+
+    Its ``params`` (the ensemble's weights and the start states) are what ``reset`` and
+    ``step`` take, so the training program gets them as an argument shared by all seeds."""
 
     def __init__(self, env: WorldModelEnv, sampler: Sampler, num_envs: int, routing: str = "grouped"):
         self.env = env
         self.sampler = sampler
+        self.score = as_score(sampler.score) if sampler.score is not None else None
         self.num_envs = num_envs
-        self.obs_dim = env.spec.obs_dim
-        self.action_spec = env.spec.action
+        self.obs_shape = tuple(env.member.obs_shape)
+        self.action_spec = env.member.action
         self.num_levels = env.num_members
+        self.params = env.default_params
         if routing not in ("grouped", "gather"):
             raise PowerkitError(f"world_model.ensemble.routing: unknown routing {routing!r} (grouped, gather)")
         self.capacity = group_capacity(num_envs, self.num_levels) if routing == "grouped" else None
@@ -157,9 +164,8 @@ class EnsembleBatchEnv:
         sampler_state, levels = jax.lax.scan(pick, sampler_state, (keys, needs_new, current))
         return levels.astype(jnp.int32), sampler_state
 
-    def reset(self, key):
+    def reset(self, key, params: WorldModelEnvParams):
         k_init, k_levels, k_obs = jax.random.split(key, 3)
-        params = self.env.default_params
         sampler_state = self.sampler.init(k_init, self.num_levels)
         levels, sampler_state = self._sample_for(
             sampler_state, jax.random.split(k_levels, self.num_envs),
@@ -168,38 +174,39 @@ class EnsembleBatchEnv:
         obs, env_state = jax.vmap(self.env.reset_to_member, (0, 0, None))(
             jax.random.split(k_obs, self.num_envs), levels, params
         )
-        return obs, EnsembleEnvState(env_state, sampler_state, params, jnp.full(self.num_levels, -jnp.inf))
+        score_state = self.score.init(self.num_levels) if self.score is not None else ()
+        return obs, EnsembleEnvState(env_state, sampler_state, score_state)
 
-    def step(self, key, state: EnsembleEnvState, action):
+    def step(self, key, state: EnsembleEnvState, action, params: WorldModelEnvParams):
         k_level, k_step, k_sample = jax.random.split(key, 3)
         n = self.num_envs
         member = step_levels(self.sampler, state.sampler, k_level, state.env.member)
         env_state = state.env._replace(member=member)
         obs, env_state, reward, terminated, truncated, _ = self.env.step_batch(
-            jax.random.split(k_step, n), env_state, action, state.params, self.capacity
+            jax.random.split(k_step, n), env_state, action, params, self.capacity
         )
         done = terminated | truncated
         new_member, sampler_state = self._sample_for(state.sampler, jax.random.split(k_sample, n), done, member)
         env_state = env_state._replace(member=new_member)
         return obs, state._replace(env=env_state, sampler=sampler_state), reward, done, member
 
-    def level_scores(self, rollout: RolloutSummary) -> LevelScores:
-        """Per-level mean of the sampler's per-step score over only the steps spent in each level."""
-        per_step = self.sampler.score(rollout, self.num_levels) if self.sampler.score is not None else jnp.zeros_like(rollout.reward)
+    def level_scores(self, per_step: jax.Array, rollout: RolloutSummary) -> LevelScores:
+        """Per-level mean of a per-step score over only the steps spent in each level."""
         levels = rollout.level.ravel()
         total = jax.ops.segment_sum(per_step.ravel(), levels, self.num_levels)
         count = jax.ops.segment_sum(jnp.ones_like(levels), levels, self.num_levels)
         return LevelScores(total / jnp.maximum(count, 1), count)
 
     def on_rollout(self, state: EnsembleEnvState, rollout: RolloutSummary):
-        best_return = state.best_return
-        if rollout.episode_return is not None:
-            ended = jnp.where(rollout.done, rollout.episode_return, -jnp.inf).ravel()
-            best_return = jnp.maximum(best_return, jax.ops.segment_max(ended, rollout.level.ravel(), self.num_levels))
-        scores = self.level_scores(rollout._replace(best_return=best_return))
+        score_state = state.score
+        if self.score is not None:
+            per_step, score_state = self.score.update(score_state, rollout, self.num_levels)
+        else:
+            per_step = jnp.zeros_like(rollout.reward)
+        scores = self.level_scores(per_step, rollout)
         sampler_state = self.sampler.update(state.sampler, scores) if self.sampler.uses_scores else state.sampler
         metrics = {
             "sampler/visit_fraction": scores.count / jnp.maximum(scores.count.sum(), 1),
             "sampler/weights": self.sampler.weights(sampler_state),
         }
-        return state._replace(sampler=sampler_state, best_return=best_return), metrics
+        return state._replace(sampler=sampler_state, score=score_state), metrics

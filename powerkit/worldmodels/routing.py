@@ -24,9 +24,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from powerkit.worldmodels.mlp import (
-    EnsembleParams, MLPSpec, apply_grouped, apply_member, decode, features, predict_member,
-)
+from powerkit.worldmodels.member import member_params
+from powerkit.worldmodels.mlp import MLPMember, MLPParams, apply_grouped, apply_layers, decode, features
 
 OVERFLOW_PROBABILITY = 1e-3
 
@@ -51,22 +50,21 @@ def capacity_ladder(num_envs: int, num_members: int, capacity: int) -> list[int]
     return sorted(c for c in steps if c >= balanced)
 
 
-def predict_gathered(spec: MLPSpec, params: EnsembleParams, member, obs, action):
-    """Reference path: each env gathers its member's weights."""
-    return jax.vmap(predict_member, (None, None, 0, 0, 0))(spec, params, member, obs, action)
+def predict_routed(spec: MLPMember, params: MLPParams, member, obs, action, capacity: int):
+    """Next observations and rewards of ``N`` envs in members ``member [N]`` (exact).
 
-
-def predict_routed(spec: MLPSpec, params: EnsembleParams, member, obs, action, capacity: int):
-    """Next observations and rewards of ``N`` envs in members ``member [N]`` (exact)."""
+    ``params`` is the stacked ensemble; its normalisers are the same in every member (fitted
+    on one split), so member 0's serve all rows."""
     num_members = params.layers[0]["w"].shape[0]
-    x = features(spec, params.inputs, obs, action)  # [N, in]
+    inputs, targets = member_params((params.inputs, params.targets), 0)
+    x = features(spec, inputs, obs, action)  # [N, in]
     one_hot = jax.nn.one_hot(member, num_members, dtype=jnp.int32)  # [N, M]
     counts = one_hot.sum(0)
     pos = (jnp.cumsum(one_hot, 0) - 1)[jnp.arange(member.shape[0]), member]  # rank within member
 
     def single():
         layers = jax.tree.map(lambda p: p[member[0]], params.layers)
-        return apply_member(spec, layers, x)
+        return apply_layers(spec, layers, x)
 
     def grouped_with(c):
         def run():
@@ -78,10 +76,10 @@ def predict_routed(spec: MLPSpec, params: EnsembleParams, member, obs, action, c
     ladder = capacity_ladder(member.shape[0], num_members, capacity)
 
     def gathered():
-        return jax.vmap(lambda m, xi: apply_member(spec, jax.tree.map(lambda p: p[m], params.layers), xi))(member, x)
+        return jax.vmap(lambda m, xi: apply_layers(spec, member_params(params.layers, m), xi))(member, x)
 
     most = counts.max()
     conditions = [most == member.shape[0], *(most <= c for c in ladder)]
     branch = jnp.select(conditions, list(range(len(conditions))), len(conditions))
     out = jax.lax.switch(branch, [single, *(grouped_with(c) for c in ladder), gathered])
-    return decode(spec, params.targets, obs, out)
+    return decode(spec, targets, obs, out)

@@ -1,54 +1,67 @@
-"""Training an ensemble of MLP world models in one jitted program, vmapped over members.
+"""Training an ensemble of world-model members in one jitted program, vmapped over members.
 
-Each member has its own key: its init and its permutation of the data every epoch come
-from it (Algorithm 1, lines 4–5), so a member trained alone with its key matches the same
-member trained inside the vmapped ensemble.
+Any ``WorldModelMember`` trains here. Each member has its own key: its init and its
+permutation of the data every epoch come from it (Algorithm 1, lines 4–5), so a member
+trained alone with its key matches the same member trained inside the vmapped ensemble.
+Minibatches are gathered by index from the dataset's frames inside the program; the
+frames are stored once (uint8 for pixels), never expanded into per-row copies.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from powerkit.config import MLPWorldModelParams
-from powerkit.data.transitions import Transitions
+from powerkit.data.transitions import Batch, Transitions
 from powerkit.errors import PowerkitError
-from powerkit.worldmodels.mlp import (
-    EnsembleParams, MLPSpec, Normalizer, apply_member, features, init_member,
-)
-
-STD_FLOOR = 1e-6  # a constant target (CartPole's reward) must not divide by zero
+from powerkit.worldmodels.member import WorldModelMember, example_batch, init_ensemble, num_members
+from powerkit.worldmodels.params import EnsembleTrainingParams
 
 
-class ArrayData(NamedTuple):
-    """Model-ready arrays (a pytree, so jitted functions take it): features and normalised targets."""
+class DeviceRows(NamedTuple):
+    """A split of a dataset as program arguments: frames once, rows by index."""
 
-    x: jax.Array  # [N, in_dim]
-    y: jax.Array  # [N, out_dim]
+    frames: jax.Array  # [F, *obs_shape]
+    obs_index: jax.Array  # [N]
+    next_index: jax.Array  # [N]
+    action: jax.Array
+    reward: jax.Array
+
+    @classmethod
+    def of(cls, data: Transitions) -> "DeviceRows":
+        return cls(jnp.asarray(data.frames), jnp.asarray(data.obs_index), jnp.asarray(data.next_index),
+                   jnp.asarray(data.action), jnp.asarray(data.reward))
 
     @property
     def size(self) -> int:
-        return int(self.x.shape[0])
+        return int(self.obs_index.shape[0])
+
+    def batch(self, idx: jax.Array) -> Batch:
+        return Batch(self.frames[self.obs_index[idx]], self.action[idx], self.reward[idx],
+                     self.frames[self.next_index[idx]])
+
+    def all(self) -> Batch:
+        return self.batch(jnp.arange(self.size))
 
 
 @dataclass
 class TrainedEnsemble:
-    spec: MLPSpec
-    params: EnsembleParams
+    member: WorldModelMember
+    params: Any  # the members' params stacked along a leading axis
     members: int
     history: list[dict] = field(default_factory=list)  # per epoch: train/val loss per member
     # Hold-out members: trained on the validation split with their own keys, never trained in.
-    holdout_params: EnsembleParams | None = None
+    holdout_params: Any | None = None
     holdout_history: list[dict] = field(default_factory=list)
 
     @property
     def holdout_members(self) -> int:
-        return 0 if self.holdout_params is None else int(self.holdout_params.layers[0]["w"].shape[0])
+        return 0 if self.holdout_params is None else num_members(self.holdout_params)
 
     @property
     def train_loss(self) -> list[float]:
@@ -59,80 +72,51 @@ class TrainedEnsemble:
         return self.history[-1]["val_loss"]
 
 
-def targets_of(data: Transitions) -> np.ndarray:
-    return np.concatenate([data.next_obs - data.obs, data.reward[:, None]], axis=1)
-
-
-def fit_normalizers(data: Transitions) -> tuple[Normalizer, Normalizer]:
-    y = targets_of(data)
-    inputs = Normalizer(jnp.asarray(data.obs.mean(0)), jnp.asarray(np.maximum(data.obs.std(0), STD_FLOOR)))
-    targets = Normalizer(jnp.asarray(y.mean(0)), jnp.asarray(np.maximum(y.std(0), STD_FLOOR)))
-    return inputs, targets
-
-
-def to_arrays(spec: MLPSpec, data: Transitions, inputs: Normalizer, targets: Normalizer) -> ArrayData:
-    x = features(spec, inputs, jnp.asarray(data.obs), jnp.asarray(data.action))
-    return ArrayData(x=x, y=targets.normalize(jnp.asarray(targets_of(data))))
-
-
 def split_dataset(data: Transitions, val_fraction: float, key: jax.Array) -> tuple[Transitions, Transitions]:
     n = len(data)
     n_val = max(1, int(round(n * val_fraction)))
     if n - n_val < 1:
         raise PowerkitError(f"world_model: {n} transitions are too few to split off {val_fraction:.0%} for validation")
     perm = np.asarray(jax.random.permutation(key, n))
-    return _subset(data, perm[n_val:]), _subset(data, perm[:n_val])
+    return data.rows(perm[n_val:]), data.rows(perm[:n_val])
 
 
-def _subset(data: Transitions, idx: np.ndarray) -> Transitions:
-    return Transitions(
-        obs=data.obs[idx], action=data.action[idx], reward=data.reward[idx],
-        next_obs=data.next_obs[idx], terminated=data.terminated[idx], start_obs=data.start_obs,
-        env_id=data.env_id, source=data.source, behavior_returns=data.behavior_returns,
-    )
-
-
-def member_loss(spec: MLPSpec, layers, x, y, target_std):
-    """Normalised L2 (the objective) and the L2 in raw target units (what is reported)."""
-    err = apply_member(spec, layers, x) - y
-    return (err**2).mean(), ((err * target_std) ** 2).mean()
-
-
-def make_epoch(spec: MLPSpec, tx: optax.GradientTransformation, batch_size: int, n_train: int) -> Callable:
-    """A pure epoch over all members: ``(layers, opt_state, member_keys, epoch, data, std) -> ...``."""
+def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch_size: int, n_train: int) -> Callable:
+    """A pure epoch over all members: ``(params, opt_state, member_keys, epoch, data) -> ...``."""
     n_batches = n_train // batch_size
     if n_batches < 1:
         raise PowerkitError(f"world_model.params.batch_size ({batch_size}) exceeds the {n_train} training transitions")
-    grad_fn = jax.value_and_grad(lambda l, x, y, s: member_loss(spec, l, x, y, s), has_aux=True)
+    grad_fn = jax.value_and_grad(member.loss, has_aux=True)
 
-    def step_member(layers, opt_state, x, y, std):
-        (loss, raw), grads = grad_fn(layers, x, y, std)
-        updates, opt_state = tx.update(grads, opt_state, layers)
-        return optax.apply_updates(layers, updates), opt_state, raw
+    def step_member(params, opt_state, batch):
+        (loss, reported), grads = grad_fn(params, batch)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, reported
 
-    step_all = jax.vmap(step_member, in_axes=(0, 0, 0, 0, None))
+    step_all = jax.vmap(step_member)
 
-    def epoch(layers, opt_state, member_keys, epoch_idx, data: ArrayData, target_std):
+    def epoch(params, opt_state, member_keys, epoch_idx, data: DeviceRows):
         keys = jax.vmap(lambda k: jax.random.fold_in(k, epoch_idx))(member_keys)
         perms = jax.vmap(lambda k: jax.random.permutation(k, n_train))(keys)
         batches = perms[:, : n_batches * batch_size].reshape(-1, n_batches, batch_size).swapaxes(0, 1)
 
         def body(carry, idx):  # idx [M, B]: each member its own minibatch
-            layers, opt_state = carry
-            layers, opt_state, raw = step_all(layers, opt_state, data.x[idx], data.y[idx], target_std)
-            return (layers, opt_state), raw
+            params, opt_state = carry
+            params, opt_state, reported = step_all(params, opt_state, data.batch(idx))
+            return (params, opt_state), reported
 
-        (layers, opt_state), raw = jax.lax.scan(body, (layers, opt_state), batches)
-        return layers, opt_state, raw.mean(0)
+        (params, opt_state), reported = jax.lax.scan(body, (params, opt_state), batches)
+        return params, opt_state, reported.mean(0)
 
     return epoch
 
 
-def make_eval(spec: MLPSpec) -> Callable:
-    """Raw-unit L2 of every member on the same data: ``[M]``."""
+def make_eval(member: WorldModelMember) -> Callable:
+    """Reported loss of every member on the whole of ``data``: ``[M]``."""
 
-    def evaluate(layers, data: ArrayData, target_std):
-        return jax.vmap(lambda l: member_loss(spec, l, data.x, data.y, target_std)[1])(layers)
+    def evaluate(params, data: DeviceRows):
+        batch = data.all()
+        return jax.vmap(lambda p: member.loss(p, batch)[1])(params)
 
     return evaluate
 
@@ -145,25 +129,25 @@ def member_keys_for(key: jax.Array, members: int) -> tuple[jax.Array, jax.Array]
 
 
 def train_members(
-    spec: MLPSpec,
-    cfg: MLPWorldModelParams,
-    train: ArrayData,
-    val: ArrayData,
-    target_std: jax.Array,
+    member: WorldModelMember,
+    cfg: EnsembleTrainingParams,
+    train: DeviceRows,
+    val: DeviceRows,
+    example: Batch,
     init_keys: jax.Array,
     data_keys: jax.Array,
     on_epoch: Callable[[int, dict], None] | None = None,
 ):
-    """Train ``len(init_keys)`` members together; returns stacked layers and per-epoch history."""
+    """Train ``len(init_keys)`` members together; returns stacked params and per-epoch history."""
     tx = optax.adam(cfg.lr)
-    layers = jax.vmap(lambda k: init_member(spec, k))(init_keys)
-    opt_state = jax.vmap(tx.init)(layers)
-    epoch_fn = jax.jit(make_epoch(spec, tx, cfg.batch_size, train.size))
-    eval_fn = jax.jit(make_eval(spec))
+    params = init_ensemble(member, init_keys, example)
+    opt_state = jax.vmap(tx.init)(params)
+    epoch_fn = jax.jit(make_epoch(member, tx, cfg.batch_size, train.size))
+    eval_fn = jax.jit(make_eval(member))
     history = []
     for e in range(cfg.epochs):
-        layers, opt_state, train_loss = epoch_fn(layers, opt_state, data_keys, e, train, target_std)
-        val_loss = eval_fn(layers, val, target_std)
+        params, opt_state, train_loss = epoch_fn(params, opt_state, data_keys, e, train)
+        val_loss = eval_fn(params, val)
         train_loss, val_loss = np.asarray(train_loss), np.asarray(val_loss)
         if not (np.isfinite(train_loss).all() and np.isfinite(val_loss).all()):
             raise PowerkitError(f"world_model: loss became non-finite in epoch {e + 1}; "
@@ -172,22 +156,23 @@ def train_members(
         history.append(row)
         if on_epoch is not None:
             on_epoch(e, row)
-    return layers, history
+    return params, history
 
 
-def train_mlp_ensemble(params: MLPWorldModelParams, ensemble, ctx, dataset: Transitions) -> TrainedEnsemble:
-    """The `world_model: mlp` stage."""
-    spec = MLPSpec(ctx.env.obs_dim, ctx.env.action_spec, tuple(params.hidden_sizes), params.activation)
+def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ensemble, ctx,
+                   dataset: Transitions) -> TrainedEnsemble:
+    """An ensemble of ``ensemble.members`` members (plus ``ensemble.holdout`` hold-out ones)
+    of ``member`` on ``dataset``."""
     k_split, k_members = jax.random.split(ctx.key)
     train_data, val_data = split_dataset(dataset, params.val_fraction, k_split)
-    inputs, targets = fit_normalizers(train_data)
-    train, val = to_arrays(spec, train_data, inputs, targets), to_arrays(spec, val_data, inputs, targets)
+    example = train_data.batch(np.arange(len(train_data)))  # what members fit fixed statistics on
+    train, val = DeviceRows.of(train_data), DeviceRows.of(val_data)
     k_main, k_holdout = jax.random.split(k_members)
     init_keys, data_keys = member_keys_for(k_main, ensemble.members)
-    layers, history = train_members(
-        spec, params, train, val, targets.std, init_keys, data_keys, on_epoch=ctx.progress_callback("world_model", params.epochs)
-    )
-    result = TrainedEnsemble(spec, EnsembleParams(layers, inputs, targets), ensemble.members, history)
+    stacked, history = train_members(
+        member, params, train, val, example, init_keys, data_keys,
+        on_epoch=ctx.progress_callback("world_model", params.epochs))
+    result = TrainedEnsemble(member, stacked, ensemble.members, history)
     if ensemble.holdout:
         # As in the paper (§4.3): hold-out members learn from the split the others never saw,
         # so their dynamics are an independent check; their "validation" is the training split.
@@ -197,10 +182,32 @@ def train_mlp_ensemble(params: MLPWorldModelParams, ensemble, ctx, dataset: Tran
                 f"batch_size {params.batch_size}; raise val_fraction or lower batch_size"
             )
         h_init, h_data = member_keys_for(k_holdout, ensemble.holdout)
-        h_layers, h_history = train_members(
-            spec, params, val, train, targets.std, h_init, h_data,
+        result.holdout_params, result.holdout_history = train_members(
+            member, params, val, train, example, h_init, h_data,
             on_epoch=ctx.progress_callback("world_model_holdout", params.epochs),
         )
-        result.holdout_params = EnsembleParams(h_layers, inputs, targets)
-        result.holdout_history = h_history
     return result
+
+
+class EnsembleWorldModel:
+    """What a `world_model` factory returns: how to make its member for an env, train an
+    ensemble of it, and read a saved member back. Built-ins and plugins share it: a new
+    architecture is a member class plus ``EnsembleWorldModel(params, make_member, from_json)``."""
+
+    def __init__(self, params: EnsembleTrainingParams,
+                 make_member: Callable[[Any, tuple[int, ...], Any], WorldModelMember],
+                 member_from_json: Callable[[dict], WorldModelMember]):
+        self.params = params
+        self._make_member = make_member
+        self.member_from_json = member_from_json
+
+    def member(self, env) -> WorldModelMember:
+        return self._make_member(self.params, tuple(env.obs_shape), env.action_spec)
+
+    def train(self, ctx, dataset: Transitions, ensemble) -> TrainedEnsemble:
+        return train_ensemble(self.member(ctx.env), self.params, ensemble, ctx, dataset)
+
+    def restore_target(self, member: WorldModelMember, members: int) -> Any:
+        """Params of the right structure for loading ``members`` saved members into."""
+        example = example_batch(member.obs_shape, member.action)
+        return init_ensemble(member, jax.random.split(jax.random.PRNGKey(0), members), example)

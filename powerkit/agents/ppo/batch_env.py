@@ -31,22 +31,22 @@ class RolloutSummary(NamedTuple):
     # The return of the episode that ended with this step, earlier rollouts' steps included
     # (0 where no episode ended); in the agent's reward units, like ``value``.
     episode_return: jax.Array | None = None
-    # ``[num_levels]``: the highest episode return finished in each level so far, this
-    # rollout included (-inf: none yet; an episode counts for the level of its last step).
-    # Filled in by the ensemble env before scoring; None elsewhere.
-    best_return: jax.Array | None = None
 
 
 class BatchEnv(Protocol):
     num_envs: int
-    obs_dim: int
+    obs_shape: tuple[int, ...]
     action_spec: ActionSpec
     obs_scale: ObsScale  # from the observation space, for PPOParams.normalize_obs
+    # What reset and step take as ``env_params``: the world models' weights (None for a real
+    # env). Passed to the training program as an argument, shared by every seed.
+    params: Any
 
-    def reset(self, key: jax.Array) -> tuple[jax.Array, Any]:
-        """Observations ``[N, obs_dim]`` and the batched state."""
+    def reset(self, key: jax.Array, params: Any) -> tuple[jax.Array, Any]:
+        """Observations ``[N, *obs_shape]`` and the batched state."""
 
-    def step(self, key: jax.Array, state: Any, action: jax.Array) -> tuple[jax.Array, Any, jax.Array, jax.Array, jax.Array]:
+    def step(self, key: jax.Array, state: Any, action: jax.Array,
+             params: Any) -> tuple[jax.Array, Any, jax.Array, jax.Array, jax.Array]:
         """``obs, state, reward, done, level`` with auto-reset; ``level`` is where each env stepped."""
 
     def on_rollout(self, state: Any, rollout: RolloutSummary) -> tuple[Any, dict[str, jax.Array]]:
@@ -54,20 +54,22 @@ class BatchEnv(Protocol):
 
 
 class GymnaxBatchEnv:
-    """``num_envs`` copies of a real gymnax env, vmapped."""
+    """``num_envs`` copies of a real env (an ``Env``), vmapped."""
+
+    params = None  # a real env's own params are small and static: closed over
 
     def __init__(self, real_env, num_envs: int):
         self.real_env = real_env
         self.num_envs = num_envs
-        self.obs_dim = real_env.obs_dim
+        self.obs_shape = real_env.obs_shape
         self.action_spec = real_env.action_spec
         self.obs_scale = real_env.obs_scale
 
-    def reset(self, key):
+    def reset(self, key, params=None):
         keys = jax.random.split(key, self.num_envs)
         return jax.vmap(self.real_env.reset)(keys)
 
-    def step(self, key, state, action):
+    def step(self, key, state, action, params=None):
         keys = jax.random.split(key, self.num_envs)
         obs, state, reward, terminated, truncated, _ = jax.vmap(self.real_env.step)(keys, state, action)
         done = terminated | truncated

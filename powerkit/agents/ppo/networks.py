@@ -88,3 +88,17 @@ class FeedForwardActorCritic(nn.Module):
     def initial_hidden(self, batch: int) -> jax.Array:
         # A zero-width carry keeps one code path for both networks.
         return jnp.zeros((batch, 0))
+
+
+def build_network(cfg, env, registry=None) -> nn.Module:
+    """The actor-critic ``cfg.network`` names (a registered ``network`` component: ``mlp``,
+    ``gru``, ...) for ``env`` (anything with an ``action_spec`` and an ``obs_scale``: a real
+    env, a ``BatchEnv``). ``cfg`` is a PPO params model (hidden_size, activation,
+    normalize_obs). The one place an actor-critic is made."""
+    if registry is None:
+        from powerkit.registry import get_registry
+
+        registry = get_registry()
+    cls = registry.get("network", cfg.network).load()
+    return cls(action=env.action_spec, hidden_size=cfg.hidden_size, activation=cfg.activation,
+               obs_scale=env.obs_scale if cfg.normalize_obs else None)

@@ -1,5 +1,5 @@
 """PPO: one implementation for curation (real env, feed-forward), the online baseline and
-the POWER agent (world models, GRU).
+the POWER agent (world models, GRU); the network is a registered ``network`` component.
 
 The whole update — rollout, GAE, epochs of minibatch updates, the level sampler's update —
 is one pure function; ``train_ppo`` jits ``n`` of them scanned together and runs that
@@ -8,6 +8,7 @@ program in chunks so the host can log and show progress in between.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
@@ -17,9 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
 from powerkit.agents.ppo.batch_env import BatchEnv, RolloutSummary
-from powerkit.agents.ppo.networks import FeedForwardActorCritic, RecurrentActorCritic
-from powerkit.config import PPOParams
+from powerkit.agents.ppo.params import PPOParams
 from powerkit.errors import PowerkitError
 
 
@@ -117,16 +118,10 @@ def plan_ppo(cfg: PPOParams) -> PPOPlan:
     return PPOPlan(steps_per_update, updates_per_chunk, num_chunks)
 
 
-def make_network(cfg: PPOParams, env, recurrent: bool):
-    """The actor-critic for ``env`` (anything with an ``action_spec`` and an ``obs_scale``:
-    a real env, a ``BatchEnv``)."""
-    cls = RecurrentActorCritic if recurrent else FeedForwardActorCritic
-    return cls(action=env.action_spec, hidden_size=cfg.hidden_size, activation=cfg.activation,
-               obs_scale=env.obs_scale if cfg.normalize_obs else None)
-
-
 def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable]:
-    """Returns pure ``init(key) -> PPOState`` and ``update(state) -> (state, metrics)``."""
+    """Returns pure ``init(key, env_params) -> PPOState`` and ``update(state, env_params) ->
+    (state, metrics)``. ``env_params`` (the world models' weights; None for a real env) is
+    an argument, not part of the state, so vmapping over seeds never copies it."""
     plan = plan_ppo(cfg)
     n_envs, n_mb = cfg.num_envs, cfg.num_minibatches
     total_opt_steps = plan.num_updates * cfg.update_epochs * n_mb
@@ -140,19 +135,19 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         optax.adam(learning_rate=lr_schedule if cfg.anneal_lr else cfg.lr, eps=1e-5),
     )
 
-    def init(key):
+    def init(key, env_params):
         k_net, k_env, k_run = jax.random.split(key, 3)
         hidden = network.initial_hidden(n_envs)
-        dummy = (jnp.zeros((1, n_envs, env.obs_dim)), jnp.zeros((1, n_envs), bool))
+        dummy = (jnp.zeros((1, n_envs, *env.obs_shape)), jnp.zeros((1, n_envs), bool))
         params = network.init(k_net, hidden, dummy)
-        obs, env_state = env.reset(k_env)
+        obs, env_state = env.reset(k_env, env_params)
         return PPOState(
             params=params, opt_state=tx.init(params), env_state=env_state, obs=obs,
             done=jnp.zeros(n_envs, bool), hidden=hidden,
             episode_return=jnp.zeros(n_envs), key=k_run, updates_done=jnp.zeros((), jnp.int32),
         )
 
-    def rollout_step(carry, _):
+    def rollout_step(env_params, carry, _):
         params, env_state, obs, done, hidden, ep_ret, key = carry
         key, k_act, k_env = jax.random.split(key, 3)
         hidden, pi, value = network.apply(params, hidden, (obs[None], done[None]))
@@ -160,7 +155,7 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         log_prob = pi.log_prob(action)
         action, log_prob = action[0], log_prob[0]
         # The unclipped sample is what the policy's log-prob is of; the env gets it clipped.
-        next_obs, env_state, reward, next_done, level = env.step(k_env, env_state, env.action_spec.to_env(action))
+        next_obs, env_state, reward, next_done, level = env.step(k_env, env_state, env.action_spec.to_env(action), env_params)
         ep_ret = ep_ret + reward
         finished = jnp.where(next_done, ep_ret, 0.0)
         ep_ret = jnp.where(next_done, 0.0, ep_ret)
@@ -185,10 +180,10 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
-    def update(state: PPOState):
+    def update(state: PPOState, env_params):
         init_hidden = state.hidden
         carry = (state.params, state.env_state, state.obs, state.done, state.hidden, state.episode_return, state.key)
-        carry, (traj, finished) = jax.lax.scan(rollout_step, carry, None, cfg.num_steps)
+        carry, (traj, finished) = jax.lax.scan(functools.partial(rollout_step, env_params), carry, None, cfg.num_steps)
         params, env_state, obs, done, hidden, ep_ret, key = carry
         _, _, last_value = network.apply(params, hidden, (obs[None], done[None]))
         advantages, targets = gae(traj, last_value[0])
@@ -245,34 +240,12 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
 
 
 def make_chunk(update: Callable, updates_per_chunk: int) -> Callable:
-    """``updates_per_chunk`` updates scanned into one pure function (jit or vmap it)."""
+    """``updates_per_chunk`` updates scanned into one pure ``chunk(state, env_params)`` (jit or vmap it)."""
 
-    def chunk(state):
-        return jax.lax.scan(lambda s, _: update(s), state, None, updates_per_chunk)
+    def chunk(state, env_params):
+        return jax.lax.scan(lambda s, _: update(s, env_params), state, None, updates_per_chunk)
 
     return chunk
-
-
-@dataclass
-class PPOResult:
-    """A trained agent, or ``seeds`` of them: then every leaf of ``params`` has a leading
-    seed axis and ``history`` holds seed means plus ``*_per_seed`` lists."""
-
-    params: Any
-    network: Any
-    plan: PPOPlan
-    history: list[dict[str, float]]
-    final_state: PPOState | None
-    seeds: int = 1
-
-    def seed_params(self, i: int) -> Any:
-        """The params of seed ``i`` (the params themselves for a single-seed agent)."""
-        return self.params if self.seeds == 1 else jax.tree.map(lambda x: x[i], self.params)
-
-    @property
-    def env_steps(self) -> int:
-        """Steps actually trained (fewer than planned when early stopping ended the run)."""
-        return int(self.history[-1]["env_steps"]) if self.history else 0
 
 
 def summarise_chunk(metrics: dict[str, np.ndarray]) -> dict[str, float]:
@@ -305,11 +278,11 @@ def train_ppo(
     env: BatchEnv,
     key: jax.Array,
     *,
-    recurrent: bool,
+    network,
     seeds: int = 1,
     vmap_seeds: bool = True,
     on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], bool | None] | None = None,
-) -> PPOResult:
+) -> TrainedAgent:
     """Train PPO on ``env``; ``on_chunk(i, plan, summary, state)`` runs on the host between
     chunks and may return True to stop training there.
 
@@ -319,29 +292,29 @@ def train_ppo(
     by chunk, so ``on_chunk`` sees the same stacked state either way.
     """
     plan = plan_ppo(cfg)
-    network = make_network(cfg, env, recurrent)
     init, update = make_ppo(cfg, env, network)
     chunk = make_chunk(update, plan.updates_per_chunk)
+    env_params = env.params
     keys = jax.random.split(key, seeds) if seeds > 1 else key
     if seeds > 1 and vmap_seeds:
-        init, chunk = jax.vmap(init), jax.vmap(chunk)
+        init, chunk = jax.vmap(init, (0, None)), jax.vmap(chunk, (0, None))
     if seeds > 1 and not vmap_seeds:
         one_chunk, one_init = jax.jit(chunk), jax.jit(init)
 
         def stack(trees):
             return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
-        def chunk(state):
-            outs = [one_chunk(jax.tree.map(lambda x: x[s], state)) for s in range(seeds)]
+        def chunk(state, env_params):
+            outs = [one_chunk(jax.tree.map(lambda x: x[s], state), env_params) for s in range(seeds)]
             return stack([o[0] for o in outs]), stack([o[1] for o in outs])
 
-        state = stack([one_init(k) for k in keys])
+        state = stack([one_init(k, env_params) for k in keys])
     else:
         chunk = jax.jit(chunk)
-        state = jax.jit(init)(keys)
+        state = jax.jit(init)(keys, env_params)
     history = []
     for i in range(plan.num_chunks):
-        state, metrics = chunk(state)
+        state, metrics = chunk(state, env_params)
         metrics = jax.device_get(metrics)
         summary = summarise_chunk(metrics) if seeds == 1 else summarise_seeds(metrics, seeds)
         summary["env_steps"] = (i + 1) * plan.updates_per_chunk * plan.steps_per_update
@@ -353,4 +326,4 @@ def train_ppo(
         history.append(summary)
         if on_chunk is not None and on_chunk(i, plan, summary, state):
             break
-    return PPOResult(state.params, network, plan, history, state, seeds)
+    return TrainedAgent(ActorCriticPolicy(network), state.params, history, seeds)

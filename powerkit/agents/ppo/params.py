@@ -1,0 +1,83 @@
+"""Params of the PPO agents (no JAX: `powerkit validate` imports this)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from powerkit.config import NetworkName, Params
+
+
+class PPOParams(Params):
+    """PPO hyperparameters. Defaults follow the paper's Table 7 (CartPole column)."""
+
+    total_timesteps: int = Field(500_000, ge=1, description="Env steps over the whole run.")
+    num_envs: int = Field(4, ge=1, description="Parallel envs stepped in one scan step.")
+    num_steps: int = Field(128, ge=1, description="Rollout length per update.")
+    update_epochs: int = Field(4, ge=1, description="Passes over each rollout.")
+    num_minibatches: int = Field(4, ge=1, description="Minibatches per epoch (split over envs).")
+    lr: float = Field(2.5e-4, gt=0, description="Adam learning rate.")
+    anneal_lr: bool = Field(True, description="Decay the learning rate linearly to 0.")
+    gamma: float = Field(0.99, gt=0, le=1, description="Discount factor.")
+    gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE λ.")
+    clip_eps: float = Field(0.2, gt=0, description="PPO ratio (and value) clipping.")
+    ent_coef: float = Field(0.01, ge=0, description="Entropy bonus coefficient.")
+    vf_coef: float = Field(0.5, ge=0, description="Value loss coefficient.")
+    max_grad_norm: float = Field(0.5, gt=0, description="Global gradient-norm clip.")
+    reward_scale: float = Field(
+        1.0, gt=0, description="Rewards are multiplied by this for learning (returns are logged unscaled). "
+        "Large returns (Pendulum's per-step costs reach -16; Acrobot's -1 per step runs for up to 500 "
+        "steps) make value gradients swamp the policy's under one global-norm clip; 0.1 brings them "
+        "into range.",
+    )
+    normalize_obs: bool = Field(
+        False, description="Scale every observation dimension with finite bounds in the env's observation "
+        "space to [-1, 1] before the network (unbounded ones pass unchanged). MountainCar needs it: its "
+        "velocity spans ±0.07, and unscaled PPO never reaches the flag.",
+    )
+    activation: Literal["tanh", "relu"] = Field("tanh", description="Activation of the dense layers.")
+    hidden_size: int = Field(128, ge=1, description="Width of the dense layers (and the GRU).")
+    network: NetworkName = Field(
+        "mlp", description="The actor-critic: a registered `network` component (mlp: feed-forward; "
+        "gru: recurrent, its hidden state reset at episode starts).",
+    )
+    log_chunks: int = Field(
+        20, ge=1, description="The jitted training program is run in this many chunks; "
+        "the host logs and shows progress between them."
+    )
+
+
+class RecurrentPPOParams(PPOParams):
+    """PPO with a GRU actor-critic; the hidden state is reset at episode starts.
+
+    More envs per scan step than the paper's 4 (with a higher learning rate): on a CPU the
+    GRU's backprop-through-time dominates and batches of one env waste it.
+    """
+
+    num_envs: int = Field(32, ge=1, description="Parallel envs stepped in one scan step.")
+    num_steps: int = Field(64, ge=1, description="Rollout length per update.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
+    total_timesteps: int = Field(1_000_000, ge=1, description="Env steps (in the world models) over the whole run.")
+    network: NetworkName = Field("gru", description="The actor-critic: a registered `network` component.")
+
+
+class CurationPPOParams(PPOParams):
+    """The feed-forward PPO that produces behaviour checkpoints for curation.
+
+    Its training is cut into ``checkpoints - 1`` equal chunks; the policy after each chunk
+    (and the random initial one) is a behaviour policy, so ``log_chunks`` is not accepted.
+    """
+
+    @model_validator(mode="after")
+    def _no_log_chunks(self):
+        if "log_chunks" in self.model_fields_set:
+            raise ValueError("log_chunks is set by dataset.params.checkpoints for curation; remove it")
+        return self
+
+    total_timesteps: int = Field(250_000, ge=1, description="Env steps of behaviour-policy training.")
+    num_envs: int = Field(16, ge=1, description="Parallel envs stepped in one scan step.")
+    num_steps: int = Field(128, ge=1, description="Rollout length per update.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
+    hidden_size: int = Field(64, ge=1, description="Width of the dense layers.")
+    log_chunks: int = Field(20, ge=1, description="Not accepted here: checkpoints sets the chunks.")

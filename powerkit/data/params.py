@@ -1,0 +1,49 @@
+"""Params of the dataset components (no JAX: `powerkit validate` imports this)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator
+
+from powerkit.agents.ppo.params import CurationPPOParams
+from powerkit.config import Params
+
+
+class DatasetParams(Params):
+    """Keys every dataset plugin accepts: what part of its data the world models see."""
+
+    ratio: float = Field(
+        100, gt=0, le=100, description="Percent of the dataset the world models train on (the paper "
+        "uses 1, 5, 10, 20, 50, 70, 100), subsampled at transition level; the full dataset is made "
+        "(and cached) once for all ratios.",
+    )
+    subsample_seed: int = Field(0, description="Seed of the transition-level subsample, fixed across runs.")
+
+
+class CuratedDatasetParams(DatasetParams):
+    """Paper §4.1: PPO in the real env, checkpoints from random to converged, episodes from each."""
+
+    transitions: int = Field(100_000, ge=100, description="Transitions to collect in total.")
+    checkpoints: int = Field(
+        10, ge=1, description="Behaviour policies: the random init plus checkpoints along training."
+    )
+    ppo: CurationPPOParams = Field(CurationPPOParams(), description="The behaviour PPO (feed-forward).")
+    save_to: str | None = Field(
+        None, description="Also write the dataset to this .npz path, for reuse with `dataset: file`."
+    )
+
+
+class FileDatasetParams(DatasetParams):
+    path: str = Field(..., description="A .npz written by powerkit (dataset: curated, save_to).")
+
+    @field_validator("path")
+    @classmethod
+    def _path_is_a_file(cls, path: str) -> str:
+        # Checked at validation (no JAX), so a study does not find out only when a cell's turn comes.
+        file = Path(path).expanduser()
+        if not file.is_file():
+            what = "is a directory" if file.is_dir() else "no such file"
+            raise ValueError(f"{path}: {what} (make a dataset file with `dataset: curated` and `save_to`, "
+                             "or check the path; relative paths are from the working directory)")
+        return path

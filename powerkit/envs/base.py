@@ -1,0 +1,43 @@
+"""The real-env contract: what curation, evaluation and the learning-curve monitor step.
+
+An ``Env`` is a single env with pure ``reset``/``step`` (vmapped by callers), so gymnax
+today and Brax tomorrow both jit with the agent. Its termination rule on observations —
+what a world-model env applies to *predicted* observations — is a registered
+``termination`` component named by the env id (``envs/termination.py``), looked up by the
+env's factory, so a plugin can add the rule of an env without touching the adapter.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Protocol
+
+import jax
+
+from powerkit.envs.spaces import ActionSpec, ObsScale
+
+TerminationFn = Callable[[jax.Array], jax.Array]  # obs [..., *obs_shape] -> terminated [...]
+
+
+class Env(Protocol):
+    env_id: str
+    obs_shape: tuple[int, ...]
+    action_spec: ActionSpec
+    obs_scale: ObsScale | None  # from finite observation bounds, for PPOParams.normalize_obs
+    max_steps: int  # the time limit: a truncation, never a termination
+    # The env's own rule on observations; None when no rule is known (a world model then
+    # cannot tell when its episodes end).
+    termination_fn: TerminationFn | None
+
+    def reset(self, key: jax.Array) -> tuple[jax.Array, Any]:
+        """``(obs, state)`` of one env."""
+
+    def step(self, key: jax.Array, state: Any, action: jax.Array) -> tuple:
+        """gymnax's six values: ``obs, state, reward, terminated, truncated, info`` with
+        auto-reset; ``info["final_observation"]`` is the observation the step reached."""
+
+    def observation_space(self) -> Any: ...
+
+    def action_space(self) -> Any: ...
+
+    def describe(self) -> dict[str, Any]:
+        """What identifies the physics (id, backend, library version), for results.json."""

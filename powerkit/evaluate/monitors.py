@@ -1,0 +1,82 @@
+"""Agent monitors: called after every training chunk with ``(summary, params, policy)``.
+
+They see only the ``Policy`` and its params, so they watch any agent that reports chunks.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from powerkit.rundir import RunLogger, save_checkpoint
+
+
+class RealEnvCurve:
+    """Plays ``episodes`` real-env episodes per seed after each chunk.
+
+    For learning curves and the exploitation gap only: nothing is selected or stopped on
+    it, so the agent stays trained on the world models alone. It acts with the same
+    stochastic policy the agent trains with, so its return and the in-model return of the
+    chunk's training episodes differ by the env alone.
+    """
+
+    def __init__(self, env, episodes: int, seeds: int, key: jax.Array):
+        self.env, self.episodes, self.seeds = env, episodes, seeds
+        self.key = jax.random.fold_in(key, 11)
+        self._evaluate = None
+
+    def __call__(self, summary: dict, params, policy) -> bool:
+        from powerkit.evaluate.real_env import make_real_env_evaluator
+
+        if self._evaluate is None:
+            self._evaluate = make_real_env_evaluator(self.env, policy, self.episodes, False, self.seeds)
+        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, summary["env_steps"]))[0])
+        summary["real_return_mean"] = float(returns.mean())
+        if self.seeds > 1:
+            summary["real_return_mean_per_seed"] = returns.mean(1).tolist()
+        return False
+
+
+class HoldoutMonitor:
+    """Hold-out members: evaluates the policy in each, checkpoints it, selects (§4.3)."""
+
+    def __init__(self, env, spec, run_dir: Path, logger: RunLogger, key: jax.Array):
+        from powerkit.evaluate.holdout import EarlyStopping
+
+        self.env, self.spec, self.run_dir, self.logger = env, spec, run_dir, logger
+        self.key = jax.random.fold_in(key, 7)
+        self.stopping = EarlyStopping(spec)
+        self._evaluate = None
+
+    def __call__(self, summary: dict, params, policy) -> bool:
+        from powerkit.evaluate.holdout import make_holdout_evaluator
+
+        step = summary["env_steps"]
+        if self._evaluate is None:
+            self._evaluate = make_holdout_evaluator(self.env, policy, self.spec.episodes)
+        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, step)))
+        save_checkpoint(self.run_dir / "checkpoints" / f"agent-{step}.msgpack", params)
+        stop = self.stopping.observe(step, returns)
+        last = self.stopping.curve[-1]
+        self.logger.log("holdout", step, {"return_mean": last["mean"], "return_std": last["std"],
+                                          "member_returns": last["member_returns"]})
+        summary["holdout_return_mean"] = last["mean"]
+        return stop
+
+    def result(self) -> dict:
+        """What ``holdout.json`` holds: the selected step, why, and the curve."""
+        return {
+            "members": self.env.num_members, "watch": self.spec.watch, "patience": self.spec.patience,
+            "selected_step": self.stopping.best_step, "reason": self.stopping.reason,
+            "curve": self.stopping.curve,
+        }
+
+
+def learning_curve(history: list[dict]) -> dict[str, list]:
+    """Per-chunk env steps, in-model return (training episodes) and real-env return."""
+    keys = {"env_steps": "env_steps", "in_model_return": "episode_return_mean", "real_return": "real_return_mean",
+            "holdout_return": "holdout_return_mean", "in_model_return_per_seed": "episode_return_mean_per_seed",
+            "real_return_per_seed": "real_return_mean_per_seed"}
+    return {out: [h.get(k) for h in history] for out, k in keys.items() if any(k in h for h in history)}

@@ -1,0 +1,320 @@
+"""The pipeline's stages as small objects: dataset → world_models → agent → evaluate.
+
+A stage names the artifacts it reads, says when it runs (``needed``), keys its output for
+the stage cache, runs, saves and loads, and contributes its section of ``results.json``.
+The pipeline (``pipeline.py``) is a loop over the stages the agent needs; resume, the cache,
+timings and progress live there once. A new kind of agent or world model is a component,
+not a new stage: the stages ask the registry's components, never a built-in by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from powerkit.cache import dataset_key, world_models_key
+from powerkit.manifest import ResolvedManifest
+from powerkit.rundir import RunLogger, load_checkpoint, write_json
+
+# Stage order; a stage's PRNG key is fold_in(root, its index here), whichever stages run.
+STAGE_ORDER = ("dataset", "world_models", "agent", "evaluate")
+
+
+@dataclass
+class StageContext:
+    """What a component's factory gets besides its params."""
+
+    env: Any  # the real env adapter
+    key: jax.Array
+    run_dir: Path
+    logger: RunLogger
+    progress: Any = None  # a rich Progress, or None
+    registry: Any = None  # the registry the manifest was validated against
+    # Called by the agent after each chunk as ``agent_monitor(summary, params, policy)``; it
+    # may add what it measured to ``summary`` (logged with the chunk) and returns True to stop
+    # training (hold-out early stopping). None when there is nothing to watch.
+    agent_monitor: Callable[[dict, Any, Any], bool] | None = None
+    seeds: int = 1  # agents the agent stage trains (evaluate.seeds)
+    vmap_seeds: bool = True  # in one vmapped program, or one after another (evaluate.seed_parallelism)
+
+    def progress_callback(self, stage: str, total: int | None) -> Callable[..., None]:
+        """``fn(i, metrics, step=i)``: logs ``metrics`` and advances a progress bar to ``i + 1``."""
+        task = self.progress.add_task(stage, total=total) if self.progress is not None else None
+
+        def report(i: int, metrics: dict, step: int | None = None) -> None:
+            self.logger.log(stage.split(":")[0], i + 1 if step is None else step, metrics)
+            if task is not None:
+                self.progress.update(task, completed=i + 1)
+
+        return report
+
+
+def vmap_seeds(parallelism: str) -> bool:
+    """``auto``: vmap seeds on an accelerator; on a CPU run them one after another, which
+    benchmarks/seeds.py measures 2.5x faster here (XLA:CPU's batched matmuls for per-seed
+    GRU weights are slow)."""
+    if parallelism == "auto":
+        return jax.default_backend() != "cpu"
+    return parallelism == "vmap"
+
+
+class Stage:
+    """One stage. ``files`` are what ``save`` writes (the stage cache copies them); a stage
+    with ``resumable = False`` runs again on every resume (it writes nothing to reuse)."""
+
+    name: str = ""
+    files: tuple[str, ...] = ()
+    resumable: bool = True
+    version: int = 1  # bump when what ``save`` writes changes: old cache entries are not reused
+
+    def __init__(self, resolved: ResolvedManifest):
+        self.resolved = resolved
+        self.m = resolved.manifest
+
+    def needed(self) -> bool:
+        return True
+
+    def cache_key(self, keys: dict[str, str]) -> str | None:
+        """The stage cache's key from the config and earlier stages' keys; None: not cached."""
+        return None
+
+    def run(self, ctx: StageContext, art: dict[str, Any]) -> Any:
+        raise NotImplementedError  # every stage below overrides it
+
+    def save(self, run_dir: Path, artifact: Any) -> None:
+        pass
+
+    def load(self, ctx: StageContext, art: dict[str, Any]) -> Any:
+        raise NotImplementedError  # every resumable stage below overrides it
+
+    def saved(self, run_dir: Path) -> bool:
+        return all((run_dir / f).exists() for f in self.files[:1])
+
+    def results(self, artifact: Any, art: dict[str, Any]) -> dict[str, Any]:
+        """This stage's sections of ``results.json``."""
+        return {}
+
+    def component(self, stage: str):
+        """The component of ``stage`` built from its params (``factory(params[, registry])``)."""
+        return self.resolved.components[stage].build(self.resolved.params_of(stage))
+
+    def call(self, stage: str, *args):
+        """Stage functions (dataset, evaluate) are called as ``factory(params, ctx, ...)``."""
+        return self.resolved.components[stage].load()(self.resolved.params_of(stage), *args)
+
+
+@dataclass
+class Dataset:
+    full: Any  # Transitions as made (and cached)
+    train: Any  # the part the world models (or an offline agent) learn from: dataset.params.ratio
+    ratio: float
+
+
+class DatasetStage(Stage):
+    name, files, version = "dataset", ("dataset.npz",), 2  # 2: frames once, episode ids, timeouts
+
+    def cache_key(self, keys):
+        return dataset_key(self.resolved.data, self.version)
+
+    def _split(self, full) -> Dataset:
+        params = self.resolved.params_of("dataset")
+        save_to = getattr(params, "save_to", None)
+        if save_to and not Path(save_to).exists():  # a cache hit or a resume skipped the factory's save
+            full.save(save_to)
+        ratio = float(getattr(params, "ratio", 100))
+        return Dataset(full, full.subsample(ratio, int(getattr(params, "subsample_seed", 0))), ratio)
+
+    def run(self, ctx, art):
+        return self._split(self.call("dataset", ctx))
+
+    def save(self, run_dir, artifact: Dataset):
+        artifact.full.save(run_dir / "dataset.npz")
+
+    def load(self, ctx, art):
+        from powerkit.data.transitions import Transitions
+
+        return self._split(Transitions.load(ctx.run_dir / "dataset.npz"))
+
+    def results(self, d: Dataset, art):
+        return {"dataset": {
+            "ratio": d.ratio, "full_transitions": len(d.full), "transitions": len(d.train),
+            "start_states": int(len(d.train.start_index)), "source": d.train.source,
+            "behavior_returns": d.train.behavior_returns,
+        }}
+
+
+class WorldModelsStage(Stage):
+    name, version = "world_models", 2  # 2: world_models.json names the member (the member protocol)
+    files = ("world_models.json", "ensemble.msgpack", "ensemble_holdout.msgpack")
+
+    def needed(self):
+        return "world_models" in self.resolved.requires
+
+    def cache_key(self, keys):
+        return world_models_key(self.resolved.data, keys["dataset"], self.version)
+
+    def run(self, ctx, art):
+        return self.component("world_model").train(ctx, art["dataset"].train, self.m.world_model.ensemble)
+
+    def save(self, run_dir, ensemble):
+        from powerkit.worldmodels.checkpoint import save_ensemble
+
+        save_ensemble(run_dir, ensemble)
+
+    def load(self, ctx, art):
+        from powerkit.worldmodels.checkpoint import load_ensemble
+
+        return load_ensemble(ctx.run_dir, self.component("world_model"))
+
+    def results(self, ensemble, art):
+        train_loss, val_loss = np.asarray(ensemble.train_loss), np.asarray(ensemble.val_loss)
+        return {"world_models": {
+            "members": ensemble.members,
+            "train_loss": train_loss.tolist(),
+            "val_loss": val_loss.tolist(),
+            "train_loss_mean": float(train_loss.mean()),
+            "val_loss_mean": float(val_loss.mean()),
+            "val_loss_median": float(np.median(val_loss)),
+            **({"holdout_members": ensemble.holdout_members,
+                "holdout_train_loss": ensemble.holdout_history[-1]["train_loss"],
+                "holdout_val_loss": ensemble.holdout_history[-1]["val_loss"]} if ensemble.holdout_members else {}),
+        }}
+
+
+@dataclass
+class Agent:
+    trained: Any  # TrainedAgent
+    holdout: dict | None = None  # holdout.json: the selected checkpoint and the curve
+
+
+class AgentStage(Stage):
+    name, files = "agent", ("agent.json",)
+
+    def inputs(self, ctx, art):
+        from powerkit.agents.base import AgentInputs
+
+        ensemble, needs = art.get("world_models"), self.resolved.requires
+        sampler = self.component("sampler") if "sampler" in needs else None
+        return AgentInputs(env=ctx.env, dataset=art["dataset"].train if "dataset" in art else None,
+                           world_models=ensemble, sampler=sampler,
+                           batch_env=lambda n: self._batch_env(ctx, art, sampler, n))
+
+    def _batch_env(self, ctx, art, sampler, num_envs: int):
+        if "world_models" in self.resolved.requires:
+            from powerkit.worldmodels.env import EnsembleBatchEnv
+
+            env = model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=False)
+            return EnsembleBatchEnv(env, sampler, num_envs, routing=self.m.world_model.ensemble.routing)
+        if "real_env" in self.resolved.requires:
+            from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
+
+            return GymnaxBatchEnv(ctx.env, num_envs)
+        raise ValueError(f"agent '{self.m.agent.plugin}' asked for an env to step but requires neither "
+                         "world_models nor real_env")
+
+    def _monitors(self, ctx, art) -> list:
+        from powerkit.evaluate.monitors import HoldoutMonitor, RealEnvCurve
+
+        ensemble, monitors = art.get("world_models"), []
+        if self.m.evaluate.curve_episodes:
+            monitors.append(RealEnvCurve(ctx.env, self.m.evaluate.curve_episodes, self.m.evaluate.seeds, ctx.key))
+        if ensemble is not None and ensemble.holdout_params is not None:
+            env = model_env(ctx.env, ensemble, art["dataset"].train, holdout=True)
+            monitors.append(HoldoutMonitor(env, self.m.agent.early_stopping, ctx.run_dir, ctx.logger, ctx.key))
+        return monitors
+
+    def run(self, ctx, art):
+        monitors = self._monitors(ctx, art)
+        # Every monitor sees every chunk (no short-circuit), then any may stop training.
+        monitor = (lambda summary, params, policy: any([mon(summary, params, policy) for mon in monitors])) \
+            if monitors else None
+        ctx = dataclasses.replace(ctx, agent_monitor=monitor, seeds=self.m.evaluate.seeds,
+                                  vmap_seeds=vmap_seeds(self.m.evaluate.seed_parallelism))
+        trained = self.component("agent").train(ctx, self.inputs(ctx, art))
+        holdout = next((mon.result() for mon in monitors if hasattr(mon, "result")), None)
+        return Agent(trained, holdout)
+
+    def save(self, run_dir, agent: Agent):
+        self.component("agent").save(run_dir, agent.trained)
+        if agent.holdout is not None:
+            write_json(run_dir / "holdout.json", agent.holdout)
+
+    def load(self, ctx, art):
+        ctx = dataclasses.replace(ctx, seeds=self.m.evaluate.seeds)
+        trained = self.component("agent").load(ctx.run_dir, ctx, self.inputs(ctx, art))
+        holdout_file = ctx.run_dir / "holdout.json"
+        return Agent(trained, json.loads(holdout_file.read_text()) if holdout_file.exists() else None)
+
+    def results(self, agent: Agent, art):
+        from powerkit.evaluate.monitors import learning_curve
+
+        trained = agent.trained
+        last = trained.history[-1] if trained.history else {}
+        sampler = self.m.sampler.plugin if self.m.sampler is not None and "sampler" in self.resolved.requires else None
+        return {
+            **({"holdout": agent.holdout} if agent.holdout is not None else {}),
+            "agent": {
+                "plugin": self.m.agent.plugin,
+                "env_steps": trained.env_steps,
+                "in_model_return_mean": last.get("episode_return_mean"),
+                "sampler": sampler,
+                "seeds": trained.seeds,
+                "level_visit_fraction": last.get("sampler/visit_fraction"),
+                "curve": learning_curve(trained.history),
+            },
+        }
+
+
+class EvaluateStage(Stage):
+    """The selected checkpoint (with hold-out members; there also the last one), or the last."""
+
+    name, resumable = "evaluate", False
+
+    def run(self, ctx, art):
+        def evaluate(params, ctx, trained):
+            return self.call("evaluate", ctx, trained)
+
+        params = None
+        agent: Agent = art["agent"]
+        trained = agent.trained
+        if agent.holdout is None:
+            evaluation = evaluate(params, ctx, trained)
+            evaluation["checkpoint"] = f"last (step {trained.env_steps})"
+        else:
+            step = agent.holdout["selected_step"]
+            selected = dataclasses.replace(trained, params=load_checkpoint(
+                ctx.run_dir / "checkpoints" / f"agent-{step}.msgpack", trained.params))
+            evaluation = evaluate(params, ctx, selected)
+            evaluation["checkpoint"] = f"selected (step {step})"
+            evaluation["last_checkpoint_return_mean"] = evaluate(params, ctx, trained)["return_mean"]
+            evaluation["last_checkpoint_step"] = trained.env_steps
+        ctx.logger.log("evaluate", trained.env_steps, {
+            "return_mean": evaluation["return_mean"], "random_return_mean": evaluation["random_return_mean"]})
+        return evaluation
+
+    def results(self, evaluation, art):
+        return {"env": evaluation.get("env"), "eval": evaluation}
+
+
+STAGES: tuple[type[Stage], ...] = (DatasetStage, WorldModelsStage, AgentStage, EvaluateStage)
+
+
+def model_env(real_env, ensemble, dataset, holdout: bool):
+    """A ``WorldModelEnv`` over the ensemble's members (or its hold-out members), starting
+    from the dataset's episode starts, ending by the real env's rules."""
+    import jax.numpy as jnp
+
+    from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
+
+    params = ensemble.holdout_params if holdout else ensemble.params
+    return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(dataset.start_obs)),
+                         real_env.termination_fn, real_env.max_steps, real_env.observation_space(),
+                         real_env.action_space())
+
+

@@ -1,0 +1,80 @@
+"""The world-model member contract, and an ensemble as members stacked on a leading axis.
+
+A member is one architecture; its functions are pure and run inside ``jit``:
+
+- ``init(key, example) -> params``        one member's params; ``example`` is the training
+                                           split as a ``Batch`` of numpy arrays (a member may
+                                           fit fixed statistics on it, e.g. normalisers)
+- ``apply(params, obs, action) -> (next_obs, reward, extras)``
+- ``loss(params, batch) -> (objective, reported)``  on a minibatch ``Batch``; ``reported``
+                                           is the loss in the units results.json shows
+- ``to_json() -> dict`` and ``from_json(d)``: the member's shape, saved beside its weights
+
+and its attributes ``obs_shape`` and ``action`` (an ``ActionSpec``). An ensemble is M
+members' params stacked along a leading axis (``init_ensemble``) and trained vmapped; a
+batch of envs in different members steps by gathering each env's member (``predict_gathered``)
+unless the member offers the faster ``predict_routed(params, member, obs, action, capacity)``
+(the MLP does: ``routing.py``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+
+from powerkit.data.transitions import Batch
+from powerkit.envs.spaces import ActionSpec
+
+
+class WorldModelMember(Protocol):
+    obs_shape: tuple[int, ...]
+    action: ActionSpec
+
+    def init(self, key: jax.Array, example: Batch) -> Any: ...
+
+    def apply(self, params: Any, obs: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array, dict]: ...
+
+    def loss(self, params: Any, batch: Batch) -> tuple[jax.Array, jax.Array]: ...
+
+    def to_json(self) -> dict: ...
+
+
+def init_ensemble(member: WorldModelMember, keys: jax.Array, example: Batch) -> Any:
+    """One member per key, stacked along a leading axis (member ``i`` depends on ``keys[i]`` only).
+
+    Vmapped over the keys, with ``example`` closed over (so a member may compute fixed
+    statistics of it with numpy): one program for all members, as training is."""
+    return jax.vmap(lambda key: member.init(key, example))(keys)
+
+
+def num_members(params: Any) -> int:
+    return int(jax.tree.leaves(params)[0].shape[0])
+
+
+def member_params(params: Any, member: jax.Array) -> Any:
+    """Member ``member``'s params out of the stacked ensemble."""
+    return jax.tree.map(lambda p: p[member], params)
+
+
+def predict_member(model: WorldModelMember, params: Any, member: jax.Array, obs, action):
+    """``(next_obs, reward)`` from one member."""
+    next_obs, reward, _ = model.apply(member_params(params, member), obs, action)
+    return next_obs, reward
+
+
+def predict_gathered(model: WorldModelMember, params: Any, member, obs, action):
+    """Every env in its own member (``member [N]``), each gathering its member's params:
+    the path any architecture takes."""
+    return jax.vmap(predict_member, (None, None, 0, 0, 0))(model, params, member, obs, action)
+
+
+def example_batch(obs_shape: tuple[int, ...], action: ActionSpec, n: int = 2, obs_dtype=jnp.float32) -> Batch:
+    """A placeholder ``Batch`` of zeros: the shapes a member's ``init`` sees, for restoring
+    saved params into their structure."""
+    import numpy as np
+
+    act = np.zeros(n, np.int32) if action.discrete else np.zeros((n, action.size), np.float32)
+    obs = np.zeros((n, *obs_shape), obs_dtype)
+    return Batch(obs, act, np.zeros(n, np.float32), obs)
