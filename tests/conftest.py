@@ -15,14 +15,13 @@ _CACHE = Path(os.environ.get("POWERKIT_TEST_JAX_CACHE", Path(tempfile.gettempdir
 
 
 def pytest_configure(config):
-    from powerkit.xla import configure_xla
-
-    configure_xla()  # XLA flags before JAX starts its backend
-
     try:
         import jax
+
+        from powerkit.xla import configure_xla
     except ImportError:  # the manifest/CLI tests run without JAX too
         return
+    configure_xla()  # XLA flags before JAX starts its backend
     jax.config.update("jax_compilation_cache_dir", str(_CACHE))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
