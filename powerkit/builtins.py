@@ -7,6 +7,7 @@ imports JAX; a component's module is imported only when a run builds it.
 
 from __future__ import annotations
 
+from powerkit.agents.bc.params import BCParams
 from powerkit.agents.ppo.params import RecurrentPPOParams
 from powerkit.config import NoParams
 from powerkit.data.params import CuratedDatasetParams, FileDatasetParams
@@ -68,6 +69,12 @@ def powerkit_register(registry) -> None:
         factory="powerkit.agents.ppo.agent:make_ppo_agent",
         requires={"dataset", "world_models", "sampler"},
         description="PPO with a GRU actor-critic, trained inside the world-model ensemble.",
+    )
+    registry.add(
+        "agent", "bc", params=BCParams,
+        factory="powerkit.agents.bc.agent:make_bc_agent",
+        requires={"dataset"},
+        description="Behaviour cloning: the dataset's actions by maximum likelihood (offline, no world model).",
     )
     registry.add(
         "evaluate", "real_env", params=RealEnvEvalParams,

@@ -1,26 +1,13 @@
-"""Behaviour cloning as a powerkit `agent` plugin: the policy that maximises the likelihood
-of the dataset's actions, trained offline on the dataset alone (requires: dataset)."""
+"""`agent: bc` — behaviour cloning: the policy that maximises the likelihood of the
+dataset's actions, trained offline on the dataset alone (requires: dataset). A real
+offline baseline, and the smallest example of an agent that needs no world model."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from pydantic import Field
-
-from powerkit.config import NetworkName, Params
-from powerkit.hookspecs import hookimpl
-
-
-class BCParams(Params):
-    epochs: int = Field(20, ge=1, description="Passes over the dataset.")
-    batch_size: int = Field(256, ge=1, description="Minibatch size.")
-    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
-    hidden_size: int = Field(64, ge=1, description="Width of the dense layers.")
-    activation: str = Field("tanh", description="tanh or relu.")
-    network: NetworkName = Field("mlp", description="A registered feed-forward `network` component.")
-    normalize_obs: bool = Field(False, description="Scale bounded observation dimensions to [-1, 1].")
-    log_chunks: int = Field(5, ge=1, description="Epochs are run in this many jitted chunks; the host logs between them.")
+from powerkit.agents.bc.params import BCParams
 
 
 class BCAgent:
@@ -132,9 +119,3 @@ class BCAgent:
 
 def make_bc_agent(params: BCParams, registry=None) -> BCAgent:
     return BCAgent(params, registry)
-
-
-@hookimpl
-def powerkit_register(registry) -> None:
-    registry.add("agent", "bc_plugin", params=BCParams, factory=make_bc_agent, requires={"dataset"},
-                 description="Behaviour cloning (plugin form).")

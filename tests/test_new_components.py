@@ -1,0 +1,55 @@
+"""Components added beside the built-ins without touching the pipeline: the behaviour-cloning
+agent (no world model) and the linear world-model plugin (the generic gather path)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from powerkit.data.transitions import Transitions
+from powerkit.manifest import load_manifest
+from powerkit.pipeline import run_pipeline
+
+TINY = Path(__file__).parents[1] / "experiments" / "tiny" / "cartpole.yaml"
+
+
+def results(run_dir: Path) -> dict:
+    return json.loads((run_dir / "results.json").read_text())
+
+
+def test_behaviour_cloning_reaches_most_of_the_behaviour_return(tmp_path, stage_cache):
+    resolved = load_manifest(TINY, overrides=["world_model=null", "sampler=null", "agent.plugin=bc",
+                                              "agent.params=null", "evaluate.curve_episodes=0"])
+    assert resolved.requires == {"dataset"} and not resolved.warnings
+    run = run_pipeline(resolved, out=tmp_path / "bc", show_progress=False, cache=stage_cache)
+    r = results(run)
+    assert "world_models" not in r and r["agent"]["sampler"] is None
+    assert set(r["timings_s"]) == {"dataset", "agent", "evaluate"}
+    behaviour = float(np.mean(r["dataset"]["behavior_returns"]))
+    assert r["eval"]["return_mean"] >= 0.8 * behaviour, (r["eval"]["return_mean"], behaviour)
+    assert r["eval"]["return_mean"] >= 3 * r["eval"]["random_return_mean"]
+    # Resuming a finished BC run loads the agent instead of training it again.
+    again = run_pipeline(resolved, out=run, show_progress=False, cache=stage_cache)
+    assert results(again)["eval"]["return_mean"] == r["eval"]["return_mean"]
+
+
+def test_bc_with_a_world_model_section_warns_that_it_is_unused():
+    resolved = load_manifest(TINY, overrides=["agent.plugin=bc", "agent.params=null"])
+    assert any(w.startswith("world_model:") and "ignored" in w for w in resolved.warnings)
+    assert any(w.startswith("sampler:") for w in resolved.warnings)
+
+
+def test_linear_world_model_plugin_beats_zero_change_and_trains_an_agent(tmp_path, stage_cache):
+    pytest.importorskip("powerkit_linear_wm", reason="pip install ./plugins/powerkit-linear-wm")
+    resolved = load_manifest(TINY, overrides=["world_model.plugin=linear", "world_model.params=null",
+                                              "agent.params.total_timesteps=50000", "evaluate.curve_episodes=0"])
+    assert resolved.components["world_model"].distribution == "powerkit-linear-wm"
+    run = run_pipeline(resolved, out=tmp_path / "linear", show_progress=False, cache=stage_cache)
+    r = results(run)
+    data = Transitions.load(run / "dataset.npz")
+    target = np.concatenate([data.next_obs - data.obs, (data.reward - data.reward.mean())[:, None]], 1)
+    zero_change = float((target**2).mean())
+    assert r["world_models"]["val_loss_mean"] < 0.1 * zero_change, (r["world_models"]["val_loss_mean"], zero_change)
+    assert json.loads((run / "world_models.json").read_text())["member"]["obs_shape"] == [4]
+    assert r["agent"]["env_steps"] > 0 and r["agent"]["in_model_return_mean"] > 0
