@@ -50,6 +50,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         for path, problems in getattr(e, "by_path", None) or [(getattr(e, "path", " ".join(manifests)), e.problems)]:
             _print_problems(path, problems)
         return 2
+    for warning in dict.fromkeys(w for run in plan.runs for w in run.resolved.warnings):
+        print(f"warning: {warning}", file=sys.stderr)
     if args.dry_run:
         plan.print()
         return 0
@@ -99,6 +101,8 @@ def _cmd_validate(args: argparse.Namespace) -> int:
             status = 2
         else:
             print(f"{path}: ok" + (f" ({len(cells)} sweep cells)" if len(cells) > 1 else ""))
+            for warning in dict.fromkeys(w for cell in cells for w in cell.resolved.warnings):
+                print(f"{path}: warning: {warning}")
     return status
 
 

@@ -61,19 +61,22 @@ def _run_entry(path: Path) -> dict[str, Any]:
 
 
 def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
-    ev, wm, agent = r["eval"], r["world_models"], r["agent"]
+    # Sections a run's stages did not produce are absent (an offline agent has no world
+    # models); only the evaluation is required.
+    ev, wm, agent = r["eval"], r.get("world_models") or {}, r.get("agent") or {}
     seeds = ev.get("seed_return_means") or [ev["return_mean"]]
     return {
         "run_dir": str(path.parent),
         "name": r["name"],
         "env": r.get("env") or ev.get("env"),
-        "sampler": agent["sampler"],
-        "ratio": float(r["dataset"].get("ratio", 100)),
-        "transitions": r["dataset"]["transitions"],
+        # A run without a sampler (bc, online PPO) is labelled by its agent.
+        "sampler": agent.get("sampler") or agent.get("plugin") or "agent",
+        "ratio": float((r.get("dataset") or {}).get("ratio", 100)),
+        "transitions": (r.get("dataset") or {}).get("transitions"),
         "seed_return_means": [float(x) for x in seeds],
         "random_return_mean": ev["random_return_mean"],
-        "train_loss": wm["train_loss"],
-        "val_loss": wm["val_loss"],
+        "train_loss": wm.get("train_loss", []),
+        "val_loss": wm.get("val_loss", []),
         "curve": agent.get("curve", {}),
         "exploitation_gap": _gap(agent.get("curve", {})),
         "aggregate": ev.get("aggregate"),
@@ -117,7 +120,7 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
     seen = set()
     for e in sorted(entries, key=lambda e: (e["env"], e["ratio"])):
         key = (e["env"], e["ratio"])
-        if key in seen:  # samplers of one ratio share the (cached) ensemble
+        if key in seen or not e["val_loss"]:  # samplers of one ratio share the (cached) ensemble
             continue
         seen.add(key)
         tl, vl = np.asarray(e["train_loss"], np.float64), np.asarray(e["val_loss"], np.float64)
