@@ -97,13 +97,20 @@ class MLPMember:
         next_obs, reward = decode(self, params.targets, obs, out)
         return next_obs, reward, {}
 
-    def loss(self, params: MLPParams, batch: Batch):
-        """Normalised L2 (the objective) and the L2 in raw target units (what is reported)."""
-        inputs, targets = jax.lax.stop_gradient((params.inputs, params.targets))  # fixed statistics
-        x = features(self, inputs, batch.obs, batch.action)
-        y = targets.normalize(targets_of(batch.obs, batch.reward, batch.next_obs))
+    def encode(self, params: MLPParams, batch: Batch) -> tuple[jax.Array, jax.Array]:
+        """Features and normalised targets of a whole split, computed once before training:
+        ``loss`` then trains on minibatches of these rows (fixed statistics, so exact)."""
+        x = features(self, params.inputs, jnp.asarray(batch.obs), jnp.asarray(batch.action))
+        y = params.targets.normalize(jnp.asarray(targets_of(batch.obs, batch.reward, batch.next_obs)))
+        return x, y
+
+    def loss(self, params: MLPParams, rows: tuple[jax.Array, jax.Array]):
+        """Normalised L2 (the objective) and the L2 in raw target units (what is reported),
+        on rows of ``encode``."""
+        x, y = rows
         err = apply_layers(self, params.layers, x) - y
-        return (err**2).mean(), ((err * targets.std) ** 2).mean()
+        target_std = jax.lax.stop_gradient(params.targets.std)
+        return (err**2).mean(), ((err * target_std) ** 2).mean()
 
     def predict_routed(self, params: MLPParams, member, obs, action, capacity: int):
         from powerkit.worldmodels.routing import predict_routed

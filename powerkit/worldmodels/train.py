@@ -49,6 +49,31 @@ class DeviceRows(NamedTuple):
         return self.batch(jnp.arange(self.size))
 
 
+class EncodedRows(NamedTuple):
+    """A split after a member's ``encode``: model-ready arrays, one row per transition."""
+
+    rows: Any  # a pytree of [N, ...] arrays
+
+    @property
+    def size(self) -> int:
+        return int(jax.tree.leaves(self.rows)[0].shape[0])
+
+    def batch(self, idx: jax.Array) -> Any:
+        return jax.tree.map(lambda x: x[idx], self.rows)
+
+    def all(self) -> Any:
+        return self.rows
+
+
+def training_rows(member: WorldModelMember, params: Any, data: Transitions) -> DeviceRows | EncodedRows:
+    """What the training program indexes minibatches from: the member's ``encode`` of the
+    whole split where it has one (work done once, e.g. normalising vector observations),
+    else the frames and row indices themselves (pixels stay uint8, gathered per minibatch)."""
+    rows = DeviceRows.of(data)
+    encode = getattr(member, "encode", None)
+    return rows if encode is None else EncodedRows(encode(params, rows.all()))
+
+
 @dataclass
 class TrainedEnsemble:
     member: WorldModelMember
@@ -95,7 +120,7 @@ def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch
 
     step_all = jax.vmap(step_member)
 
-    def epoch(params, opt_state, member_keys, epoch_idx, data: DeviceRows):
+    def epoch(params, opt_state, member_keys, epoch_idx, data: DeviceRows | EncodedRows):
         keys = jax.vmap(lambda k: jax.random.fold_in(k, epoch_idx))(member_keys)
         perms = jax.vmap(lambda k: jax.random.permutation(k, n_train))(keys)
         batches = perms[:, : n_batches * batch_size].reshape(-1, n_batches, batch_size).swapaxes(0, 1)
@@ -114,7 +139,7 @@ def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch
 def make_eval(member: WorldModelMember) -> Callable:
     """Reported loss of every member on the whole of ``data``: ``[M]``."""
 
-    def evaluate(params, data: DeviceRows):
+    def evaluate(params, data: DeviceRows | EncodedRows):
         batch = data.all()
         return jax.vmap(lambda p: member.loss(p, batch)[1])(params)
 
@@ -131,8 +156,8 @@ def member_keys_for(key: jax.Array, members: int) -> tuple[jax.Array, jax.Array]
 def train_members(
     member: WorldModelMember,
     cfg: EnsembleTrainingParams,
-    train: DeviceRows,
-    val: DeviceRows,
+    train_data: Transitions,
+    val_data: Transitions,
     example: Batch,
     init_keys: jax.Array,
     data_keys: jax.Array,
@@ -141,6 +166,9 @@ def train_members(
     """Train ``len(init_keys)`` members together; returns stacked params and per-epoch history."""
     tx = optax.adam(cfg.lr)
     params = init_ensemble(member, init_keys, example)
+    # ``encode`` sees one member's params: what it reads (fixed statistics) is the same in all.
+    first = jax.tree.map(lambda x: x[0], params)
+    train, val = training_rows(member, first, train_data), training_rows(member, first, val_data)
     opt_state = jax.vmap(tx.init)(params)
     epoch_fn = jax.jit(make_epoch(member, tx, cfg.batch_size, train.size))
     eval_fn = jax.jit(make_eval(member))
@@ -166,24 +194,23 @@ def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ens
     k_split, k_members = jax.random.split(ctx.key)
     train_data, val_data = split_dataset(dataset, params.val_fraction, k_split)
     example = train_data.batch(np.arange(len(train_data)))  # what members fit fixed statistics on
-    train, val = DeviceRows.of(train_data), DeviceRows.of(val_data)
     k_main, k_holdout = jax.random.split(k_members)
     init_keys, data_keys = member_keys_for(k_main, ensemble.members)
     stacked, history = train_members(
-        member, params, train, val, example, init_keys, data_keys,
+        member, params, train_data, val_data, example, init_keys, data_keys,
         on_epoch=ctx.progress_callback("world_model", params.epochs))
     result = TrainedEnsemble(member, stacked, ensemble.members, history)
     if ensemble.holdout:
         # As in the paper (§4.3): hold-out members learn from the split the others never saw,
         # so their dynamics are an independent check; their "validation" is the training split.
-        if val.size < params.batch_size:
+        if len(val_data) < params.batch_size:
             raise PowerkitError(
-                f"world_model.ensemble.holdout: the held-out split has {val.size} transitions, fewer than "
+                f"world_model.ensemble.holdout: the held-out split has {len(val_data)} transitions, fewer than "
                 f"batch_size {params.batch_size}; raise val_fraction or lower batch_size"
             )
         h_init, h_data = member_keys_for(k_holdout, ensemble.holdout)
         result.holdout_params, result.holdout_history = train_members(
-            member, params, val, train, example, h_init, h_data,
+            member, params, val_data, train_data, example, h_init, h_data,
             on_epoch=ctx.progress_callback("world_model_holdout", params.epochs),
         )
     return result
