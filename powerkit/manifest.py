@@ -628,7 +628,9 @@ def manifest_json_schema(registry: Registry | None = None) -> dict[str, Any]:
                 param_models.append(component.params)
     # One call for every model, so their $defs share one namespace (pydantic renames
     # clashing class names) and every "#/$defs/..." ref resolves from the document root.
-    stage_models = {stage: Manifest.model_fields[stage].annotation for stage in STAGE_KINDS}
+    # (An optional section's annotation is ``Model | None``: its model is the schema's.)
+    stage_models = {stage: next(t for t in _flatten([Manifest.model_fields[stage].annotation]) if _is_model(t))
+                    for stage in STAGE_KINDS}
     # Framework-level keys beside plugin/params (world_model.ensemble, evaluate.seeds, ...).
     extra_fields = {stage: {n: f for n, f in model.model_fields.items() if n not in StageSpec.model_fields}
                     for stage, model in stage_models.items()}

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from powerkit.cache import stage_keys
+from powerkit.cache import StageCache, dataset_key, stage_keys, world_models_key
+from powerkit.stages import DatasetStage, WorldModelsStage
 
 
 def manifest_with_dataset_file(path) -> dict:
@@ -29,3 +30,33 @@ def test_a_missing_dataset_file_still_gets_a_key(tmp_path):
     # The loader reports the missing file with its own clear error; the key must not crash first.
     keys = stage_keys(manifest_with_dataset_file(tmp_path / "absent.npz"))
     assert set(keys) == {"dataset", "world_models"}
+
+
+def test_without_a_world_model_section_there_is_only_the_dataset_key(tmp_path):
+    path = tmp_path / "data.npz"
+    path.write_bytes(b"a dataset")
+    with_wm = manifest_with_dataset_file(path)
+    without = {k: v for k, v in with_wm.items() if k != "world_model"}
+    keys = stage_keys(without)
+    assert set(keys) == {"dataset"}
+    assert keys["dataset"] == stage_keys(with_wm)["dataset"]  # the dataset does not depend on it
+    assert keys["dataset"] == dataset_key(without, DatasetStage.version)
+    assert stage_keys(with_wm)["world_models"] == world_models_key(with_wm, keys["dataset"], WorldModelsStage.version)
+
+
+def test_stage_cache_stores_and_restores_the_files_it_is_given(tmp_path):
+    run, other = tmp_path / "run", tmp_path / "other"
+    run.mkdir(), other.mkdir()
+    (run / "a.bin").write_bytes(b"A")
+    (run / "b.bin").write_bytes(b"B")
+    (run / "not_listed.bin").write_bytes(b"X")
+    cache = StageCache(tmp_path / "cache")
+    assert not cache.restore("dataset", "k1", other, ("a.bin",))  # no entry yet
+    cache.store("dataset", "k1", run, ("a.bin", "b.bin", "absent.bin"))
+    assert cache.restore("dataset", "k1", other, ("a.bin", "b.bin", "absent.bin"))
+    assert sorted(p.name for p in other.iterdir()) == ["a.bin", "b.bin"]
+    assert (other / "a.bin").read_bytes() == b"A" and (other / "b.bin").read_bytes() == b"B"
+    assert not cache.restore("dataset", "k2", other, ("a.bin",))  # another key: a miss
+    # No cache root: storing is a no-op and restoring always misses.
+    StageCache(None).store("dataset", "k1", run, ("a.bin",))
+    assert not StageCache(None).restore("dataset", "k1", other, ("a.bin",))

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from powerkit.config import CurationPPOParams, RecurrentPPOParams
+from powerkit.agents.ppo.params import CurationPPOParams, RecurrentPPOParams
+from powerkit.config import Params
 from powerkit.manifest import (
     STAGE_KINDS,
     Manifest,
@@ -362,3 +363,65 @@ def test_json_schema_accepts_what_validate_accepts_and_rejects_a_typo(registry):
     data["evaluate"]["params"]["episodes"] = "five"  # neither an integer nor an interpolation
     errors = sorted(".".join(map(str, e.absolute_path)) for e in validator.iter_errors(data))
     assert errors == ["evaluate.params.episodes", "world_model.params"], errors
+
+
+# --- optional sections, checked against what the agent requires ---------------------------
+
+WORLD_MODEL_SECTION = "world_model:\n  plugin: mlp\n  params: {epochs: 1}\n  ensemble: {members: 3}\n"
+SAMPLER_SECTION = "sampler:\n  plugin: dr\n"
+
+
+def test_an_agent_training_in_world_models_needs_a_world_model_section(write, registry):
+    assert registry.get("agent", "ppo_rnn").requires == {"dataset", "world_models", "sampler"}
+    path = write(**r(WORLD_MODEL_SECTION, ""))
+    assert problems_of(path, registry) == [
+        "world_model: agent 'ppo_rnn' trains in world models and needs a world_model section: "
+        "an ensemble to train in, e.g. {plugin: mlp}"
+    ]
+    # Without both, each section is named, in manifest order.
+    both = write(VALID.replace(WORLD_MODEL_SECTION, "").replace(SAMPLER_SECTION, ""))
+    assert [p.split(":")[0] for p in problems_of(both, registry)] == ["world_model", "sampler"]
+
+
+def test_a_valid_manifest_has_no_warnings_and_its_agents_requires(write, registry):
+    resolved = load_manifest(write(), registry=registry)
+    assert resolved.warnings == ()
+    assert resolved.requires == {"dataset", "world_models", "sampler"}
+
+
+class _OfflineParams(Params):
+    total_timesteps: int = 1
+
+
+@pytest.fixture
+def offline_registry():
+    """The built-ins plus an agent that needs only the dataset (as behaviour cloning does)."""
+    reg = load_registry()
+    with reg.attribute_to("test-dist"):
+        reg.add("agent", "offline", params=_OfflineParams, factory="x:y", requires={"dataset"})
+    return reg
+
+
+def test_a_section_the_agent_does_not_use_is_a_warning_not_a_problem(write, offline_registry):
+    path = write(**r("plugin: ppo_rnn", "plugin: offline"))
+    resolved = load_manifest(path, registry=offline_registry)
+    assert resolved.requires == {"dataset"}
+    assert resolved.manifest.world_model is not None  # kept as written; the run ignores it
+    assert resolved.warnings == (
+        "world_model: agent 'offline' does not use world models (it requires: dataset); the section is ignored",
+        "sampler: agent 'offline' does not use sampler (it requires: dataset); the section is ignored",
+    )
+    # Without those sections the same agent validates cleanly: they are optional.
+    bare = write(VALID.replace("plugin: ppo_rnn", "plugin: offline")
+                 .replace(WORLD_MODEL_SECTION, "").replace(SAMPLER_SECTION, ""), name="bare.yaml")
+    resolved = load_manifest(bare, registry=offline_registry)
+    assert resolved.warnings == ()
+    assert resolved.manifest.world_model is None and resolved.manifest.sampler is None
+    assert set(resolved.components) == set(STAGE_KINDS) - {"world_model", "sampler"}
+
+
+def test_json_schema_does_not_require_the_optional_sections(registry):
+    schema = manifest_json_schema(registry)
+    assert {"world_model", "sampler"} <= set(schema["properties"])
+    assert not {"world_model", "sampler"} & set(schema.get("required", []))
+    assert {"env", "dataset", "agent", "evaluate"} <= set(schema["required"])

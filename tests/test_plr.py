@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from powerkit.config import PLRParams
+from powerkit.samplers.params import PLRParams
 from powerkit.samplers.base import LevelScores
 from powerkit.samplers.plr import (
     PLRState, make_plr, replay_weights, score_weights, should_replay, staleness_weights,

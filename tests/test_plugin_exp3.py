@@ -51,7 +51,7 @@ def test_plugin_sampler_trains_cartpole(exp3, stage_cache, tmp_path):
     out = run_pipeline(load_manifest(TINY, overrides=["sampler.plugin=exp3"]), out=tmp_path / "exp3",
                        show_progress=False, cache=stage_cache)
     r = json.loads((out / "results.json").read_text())
-    assert r["agent"]["sampler"] == "exp3"
+    assert r["agent"]["sampler"] == "exp3" and r["agent"]["plugin"] == "ppo_rnn"
     assert r["eval"]["return_mean"] >= 100 and r["eval"]["return_mean"] >= 3 * r["eval"]["random_return_mean"]
     # The bandit really moved: its weights are no longer uniform.
     weights = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]

@@ -29,6 +29,7 @@ from powerkit.registry import (
 BUILTINS = {
     ("env", "gymnax"), ("dataset", "curated"), ("dataset", "file"), ("world_model", "mlp"),
     ("sampler", "dr"), ("agent", "ppo_rnn"), ("evaluate", "real_env"),
+    ("termination", "CartPole-v1"), ("network", "mlp"), ("network", "gru"),
 }
 
 UCB_PLUGIN = """
@@ -140,7 +141,7 @@ def test_duplicate_name_across_distributions_names_both(site):
 
 def test_duplicate_of_a_builtin_names_powerkit(site):
     write_dist(site, "shadow", "2.0", {"shadow": "pk_fake_shadow"}, {"pk_fake_shadow": """
-        from powerkit.config import DRParams
+        from powerkit.samplers.params import DRParams
         from powerkit.hookspecs import hookimpl
 
         @hookimpl
@@ -176,7 +177,7 @@ def test_broken_plugin_is_reported_and_the_others_still_load(site):
 
 def test_plugin_whose_hook_raises_is_broken_and_its_partial_adds_dropped(site):
     write_dist(site, "half", "0.3", {"half": "pk_fake_half"}, {"pk_fake_half": """
-        from powerkit.config import DRParams
+        from powerkit.samplers.params import DRParams
         from powerkit.hookspecs import hookimpl
 
         @hookimpl
@@ -284,3 +285,57 @@ def test_builtins_load_even_without_an_installed_entry_point(monkeypatch):
     registry = load_registry()
     assert BUILTINS <= {(c.kind, c.name) for c in registry.components()}
     assert registry.get("agent", "ppo_rnn").distribution == "powerkit"
+
+
+def test_requires_is_for_agents_only_and_names_known_needs():
+    registry = Registry()
+    with registry.attribute_to("test-dist"):
+        with pytest.raises(PluginError, match=r"sampler 'picky': only agents declare requires"):
+            registry.add("sampler", "picky", params=_P, factory="m:f", requires={"dataset"})
+        with pytest.raises(PluginError, match=r"agent 'a': unknown requires \['replay_buffer'\] "
+                                              r"\(choose from: dataset, world_models, sampler, real_env\)"):
+            registry.add("agent", "a", params=_P, factory="m:f", requires={"dataset", "replay_buffer"})
+        with pytest.raises(PluginError, match=r"requires with 'sampler' needs 'world_models' too"):
+            registry.add("agent", "b", params=_P, factory="m:f", requires={"dataset", "sampler"})
+        assert registry.names("agent") == [] and registry.names("sampler") == []  # nothing half-added
+        power = registry.add("agent", "power", params=_P, factory="m:f")
+        offline = registry.add("agent", "offline", params=_P, factory="m:f", requires=["dataset", "real_env"])
+        score = registry.add("score", "s", params=_P, factory="m:f")
+    assert power.requires == {"dataset", "world_models", "sampler"}  # the default: a POWER agent
+    assert offline.requires == {"dataset", "real_env"}
+    assert score.requires == frozenset()
+    assert load_registry().get("agent", "ppo_rnn").requires == {"dataset", "world_models", "sampler"}
+
+
+def test_component_build_passes_the_registry_only_to_factories_that_take_it():
+    registry = load_registry()
+    calls = []
+
+    def with_registry(params, registry):
+        calls.append(("with", params, registry))
+        return "built-with"
+
+    def without_registry(params):
+        calls.append(("without", params))
+        return "built-without"
+
+    with registry.attribute_to("test-dist"):
+        a = registry.add("score", "takes_registry", params=_P, factory=with_registry)
+        b = registry.add("score", "plain", params=_P, factory=without_registry)
+    assert a.registry is registry and b.registry is registry
+    assert a.build(_P(x=2)) == "built-with"
+    assert b.build() == "built-without"  # no params: the params model's defaults
+    assert calls == [("with", _P(x=2), registry), ("without", _P())]
+    # A built-in factory that takes `registry` (PLR looks its score up there) gets this one:
+    # a score known only to this registry is found, by validation (its context) and by PLR.
+    from powerkit.samplers.params import PLRParams
+
+    def my_score(rollout, num_levels):
+        return rollout.advantage
+
+    with registry.attribute_to("test-dist"):
+        registry.add("score", "mine", params=_P, factory=lambda params: my_score)
+    with pytest.raises(ValueError, match="unknown score 'mine'"):
+        PLRParams(score="mine")  # the process-wide registry has no such score
+    params = PLRParams.model_validate({"score": "mine"}, context={"registry": registry})
+    assert registry.get("sampler", "plr").build(params).score is my_score

@@ -13,8 +13,7 @@ SAMPLERS = REGISTRY.names("sampler")
 
 
 def build(name) -> Sampler:
-    comp = REGISTRY.get("sampler", name)
-    return comp.load()(comp.params())
+    return REGISTRY.get("sampler", name).build()
 
 
 @pytest.mark.parametrize("name", SAMPLERS)

@@ -16,14 +16,25 @@ import numpy as np
 import pytest
 
 from powerkit.agents.ppo.batch_env import RolloutSummary
-from powerkit.config import PLRParams
+from powerkit.samplers.params import PLRParams
 from powerkit.samplers.plr import make_plr
-from powerkit.samplers.scores import l1_value_loss, max_mc, positive_value_loss
+from powerkit.samplers.scores import (
+    MAX_MC, Score, as_score, l1_value_loss, make_max_mc, max_mc_score, positive_value_loss,
+)
 from powerkit.worldmodels.env import EnsembleBatchEnv
 
 GAMMA, LAM = 0.99, 0.95
 SCORES = ["l1_value_loss", "positive_value_loss", "max_mc"]
-SCORE_FNS = {"l1_value_loss": l1_value_loss, "positive_value_loss": positive_value_loss, "max_mc": max_mc}
+
+
+def max_mc_first_rollout(rollout, num_levels):
+    """MaxMC on a first rollout: the Score's update from its initial state (no best yet)."""
+    per_step, _ = MAX_MC.update(MAX_MC.init(num_levels), rollout, num_levels)
+    return per_step
+
+
+SCORE_FNS = {"l1_value_loss": l1_value_loss, "positive_value_loss": positive_value_loss,
+             "max_mc": max_mc_first_rollout}
 
 
 # --- numpy reference ----------------------------------------------------------------------
@@ -130,13 +141,26 @@ def to_summary(r: dict) -> RolloutSummary:
 FIXED = rollout_dict(LEVEL, DONE, REWARD, VALUE, LAST_VALUE)
 
 
-@functools.lru_cache(maxsize=None)
-def level_scores_fn(score: str, num_levels: int):
-    """The env's own aggregation on a bare EnsembleBatchEnv, jitted once per (score, M)."""
+def bare_env(score: str, num_levels: int) -> EnsembleBatchEnv:
+    """A bare EnsembleBatchEnv (no world model) whose PLR sampler scores with ``score``."""
     env = EnsembleBatchEnv.__new__(EnsembleBatchEnv)
     env.sampler = make_plr(PLRParams(score=score))
+    env.score = as_score(env.sampler.score)
     env.num_levels = num_levels
-    return jax.jit(env.level_scores)
+    return env
+
+
+@functools.lru_cache(maxsize=None)
+def level_scores_fn(score: str, num_levels: int):
+    """The sampler's score on a first rollout, aggregated by the env's own ``level_scores``
+    on a bare EnsembleBatchEnv, jitted once per (score, M)."""
+    env = bare_env(score, num_levels)
+
+    def level_scores(rollout):
+        per_step, _ = env.score.update(env.score.init(num_levels), rollout, num_levels)
+        return env.level_scores(per_step, rollout)
+
+    return jax.jit(level_scores)
 
 
 @functools.lru_cache(maxsize=None)
@@ -184,6 +208,20 @@ def test_max_mc_is_level_max_return_minus_value():
             lvl = LEVEL[t, n]
             best = max(ret[s, m] for s in range(6) for m in range(3) if LEVEL[s, m] == lvl)
             assert out[t, n] == pytest.approx(best - VALUE[t, n], rel=1e-5, abs=1e-5)
+
+
+def test_max_mc_is_a_stateful_score_and_plain_scores_are_wrapped():
+    assert isinstance(MAX_MC, Score) and make_max_mc(None) is MAX_MC and as_score(MAX_MC) is MAX_MC
+    assert np.isneginf(np.asarray(MAX_MC.init(M))).all() and MAX_MC.init(M).shape == (M,)
+    # A plain function becomes a Score without state whose update is the function itself.
+    wrapped = as_score(l1_value_loss)
+    assert wrapped.init(M) == ()
+    s = to_summary(FIXED)
+    per_step, state = wrapped.update(wrapped.init(M), s, M)
+    assert state == ()
+    close(per_step, np.abs(FIXED["advantage"]))
+    # With no best return yet, MaxMC is scored from this rollout's best return-to-go per level.
+    close(max_mc_score(s, jnp.full(M, -jnp.inf), M), np_per_step("max_mc", FIXED, M))
 
 
 def test_l1_and_positive_value_loss_relation():
@@ -284,10 +322,7 @@ def test_eq5_positive_value_loss_single_full_episode():
 
 
 def maxmc_env(num_levels: int):
-    env = EnsembleBatchEnv.__new__(EnsembleBatchEnv)
-    env.sampler = make_plr(PLRParams(score="max_mc"))
-    env.num_levels = num_levels
-    return env
+    return bare_env("max_mc", num_levels)
 
 
 def test_max_mc_uses_best_episode_return_across_rollouts():
@@ -295,7 +330,7 @@ def test_max_mc_uses_best_episode_return_across_rollouts():
 
     env = maxmc_env(2)
     on_rollout = jax.jit(env.on_rollout)
-    state = EnsembleEnvState(None, env.sampler.init(jax.random.PRNGKey(0), 2), None, jnp.full(2, -jnp.inf))
+    state = EnsembleEnvState(None, env.sampler.init(jax.random.PRNGKey(0), 2), env.score.init(2))
 
     def summary(value, done, episode_return, level):
         value = np.asarray(value, np.float32)[:, None]
@@ -307,14 +342,14 @@ def test_max_mc_uses_best_episode_return_across_rollouts():
     # MaxMC = mean(−3 − V) = −3 + 1.7333 = −1.26667 (Robust PLR's score; the old per-rollout
     # return-to-go rule gave +0.733 here). Level 1 unvisited.
     state, _ = on_rollout(state, summary([-2.5, -1.8, -0.9], [0, 0, 1], [0, 0, -3.0], [0, 0, 0]))
-    close(state.best_return[0], -3.0)
-    assert np.isneginf(float(state.best_return[1]))
+    close(state.score[0], -3.0)  # MaxMC's state: the best finished return per level
+    assert np.isneginf(float(state.score[1]))
     close(state.sampler.scores[0], -3.0 + (2.5 + 1.8 + 0.9) / 3)
     # Rollout 2: a worse episode (return −5) in level 0 keeps the best at −3: mean(−3 − (−1)) = −2.
     # Level 1 (t=3 only) finishes no episode: it is scored from its best return-to-go this
     # rollout, −1 + 0.99·0 (bootstrapped from the last value 0) = −1, minus V = −1 -> 0.
     state, _ = on_rollout(state, summary([-1, -1, -1, -1], [0, 0, 1, 0], [0, 0, -5.0, 0], [0, 0, 0, 1]))
-    close(state.best_return, [-3.0, -np.inf])
+    close(state.score, [-3.0, -np.inf])
     close(state.sampler.scores, [-2.0, 0.0])
 
 

@@ -51,6 +51,8 @@ def positive_value_loss(rollout: RolloutSummary, num_levels: int) -> jax.Array:
 def best_returns(best: jax.Array, rollout: RolloutSummary, num_levels: int) -> jax.Array:
     """``best [num_levels]`` raised by the episodes this rollout finished (an episode counts
     for the level of its last step; -inf: none finished yet)."""
+    if rollout.episode_return is None:  # a rollout that does not say: nothing finished
+        return best
     ended = jnp.where(rollout.done, rollout.episode_return, -jnp.inf).ravel()
     return jnp.maximum(best, jax.ops.segment_max(ended, rollout.level.ravel(), num_levels))
 
