@@ -9,6 +9,7 @@ not a new stage: the stages ask the registry's components, never a built-in by n
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import json
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ import jax
 import numpy as np
 
 from powerkit.cache import dataset_key, world_models_key
+from powerkit.errors import PowerkitError
 from powerkit.manifest import ResolvedManifest
 from powerkit.rundir import RunLogger, load_checkpoint, write_json
 
@@ -64,7 +66,7 @@ def vmap_seeds(parallelism: str) -> bool:
     return parallelism == "vmap"
 
 
-class Stage:
+class Stage(abc.ABC):
     """One stage. ``files`` are what ``save`` writes (the stage cache copies them); a stage
     with ``resumable = False`` runs again on every resume (it writes nothing to reuse)."""
 
@@ -84,14 +86,16 @@ class Stage:
         """The stage cache's key from the config and earlier stages' keys; None: not cached."""
         return None
 
+    @abc.abstractmethod
     def run(self, ctx: StageContext, art: dict[str, Any]) -> Any:
-        raise NotImplementedError  # every stage below overrides it
+        """Make the stage's artifact from the earlier stages' (``art``, by stage name)."""
 
     def save(self, run_dir: Path, artifact: Any) -> None:
-        pass
+        """Write ``files`` into the run directory (a stage that keeps nothing writes nothing)."""
 
     def load(self, ctx: StageContext, art: dict[str, Any]) -> Any:
-        raise NotImplementedError  # every resumable stage below overrides it
+        """Read back what ``save`` wrote; only resumable stages are ever loaded."""
+        raise PowerkitError(f"stage {self.name} keeps nothing to load; it runs again on resume")
 
     def saved(self, run_dir: Path) -> bool:
         return all((run_dir / f).exists() for f in self.files[:1])
@@ -215,7 +219,7 @@ class AgentStage(Stage):
             from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
 
             return GymnaxBatchEnv(ctx.env, num_envs)
-        raise ValueError(f"agent '{self.m.agent.plugin}' asked for an env to step but requires neither "
+        raise PowerkitError(f"agent '{self.m.agent.plugin}' asked for an env to step but requires neither "
                          "world_models nor real_env")
 
     def _monitors(self, ctx, art) -> list:

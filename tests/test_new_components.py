@@ -53,3 +53,36 @@ def test_linear_world_model_plugin_beats_zero_change_and_trains_an_agent(tmp_pat
     assert r["world_models"]["val_loss_mean"] < 0.1 * zero_change, (r["world_models"]["val_loss_mean"], zero_change)
     assert json.loads((run / "world_models.json").read_text())["member"]["obs_shape"] == [4]
     assert r["agent"]["env_steps"] > 0 and r["agent"]["in_model_return_mean"] > 0
+
+
+def test_host_fed_minibatches_train_the_same_members_as_device_fed(random_cartpole_data, cartpole_env):
+    """feed: host keeps the frames in host memory and sends each minibatch (for pixel datasets
+    larger than the device); the members match those trained with the split on the device."""
+    import jax
+
+    linear = pytest.importorskip("powerkit_linear_wm", reason="pip install ./plugins/powerkit-linear-wm")
+    from powerkit.manifest import EnsembleSpec
+    from tests.conftest import StubContext
+
+    data = random_cartpole_data.rows(np.arange(4000))
+    trained = {}
+    for feed in ("device", "host"):
+        wm = linear.make_linear_world_model(linear.LinearWorldModelParams(feed=feed, epochs=2, batch_size=128))
+        trained[feed] = wm.train(StubContext(cartpole_env, jax.random.PRNGKey(0)), data, EnsembleSpec(members=3))
+    for a, b in zip(jax.tree.leaves(trained["device"].params), jax.tree.leaves(trained["host"].params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(trained["device"].val_loss, trained["host"].val_loss, rtol=1e-5)
+
+
+def test_an_mlp_member_refuses_host_feed(random_cartpole_data, cartpole_env):
+    import jax
+
+    from powerkit.errors import PowerkitError
+    from powerkit.manifest import EnsembleSpec
+    from powerkit.worldmodels.mlp import make_mlp_world_model
+    from powerkit.worldmodels.params import MLPWorldModelParams
+    from tests.conftest import StubContext
+
+    wm = make_mlp_world_model(MLPWorldModelParams(hidden_sizes=[8], epochs=1, feed="host"))
+    with pytest.raises(PowerkitError, match="feed: device"):
+        wm.train(StubContext(cartpole_env, jax.random.PRNGKey(0)), random_cartpole_data, EnsembleSpec(members=2))

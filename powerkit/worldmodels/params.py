@@ -17,6 +17,12 @@ class EnsembleTrainingParams(Params):
     batch_size: int = Field(256, ge=1, description="Minibatch size per member.")
     epochs: int = Field(8, ge=1, description="Passes over the training split; each member has its own order.")
     val_fraction: float = Field(0.1, gt=0, lt=1, description="Held out for validation loss.")
+    feed: Literal["auto", "device", "host"] = Field(
+        "auto", description="Where minibatches come from: device: the split's frames sit on the device "
+        "and an epoch is one program; host: frames stay in host memory and each minibatch is gathered "
+        "there and sent (datasets larger than the device's memory, e.g. pixels); auto: host when the "
+        "frames exceed 1 GiB and the member has no encode step.",
+    )
 
 
 class MLPWorldModelParams(EnsembleTrainingParams):

@@ -106,11 +106,26 @@ def split_dataset(data: Transitions, val_fraction: float, key: jax.Array) -> tup
     return data.rows(perm[n_val:]), data.rows(perm[:n_val])
 
 
-def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch_size: int, n_train: int) -> Callable:
-    """A pure epoch over all members: ``(params, opt_state, member_keys, epoch, data) -> ...``."""
-    n_batches = n_train // batch_size
-    if n_batches < 1:
-        raise PowerkitError(f"world_model.params.batch_size ({batch_size}) exceeds the {n_train} training transitions")
+# Frames above this size stay in host memory and minibatches are fed one by one
+# (``feed: auto``); below it the whole split sits on the device and an epoch is one program.
+HOST_FEED_BYTES = 1 << 30
+
+
+class HostRows(NamedTuple):
+    """A split left in host memory (numpy): minibatches are gathered there and sent per step."""
+
+    data: Transitions
+
+    @property
+    def size(self) -> int:
+        return len(self.data)
+
+    def batch(self, idx: np.ndarray) -> Batch:
+        return self.data.batch(idx)
+
+
+def _step_all(member: WorldModelMember, tx: optax.GradientTransformation) -> Callable:
+    """One optimiser step of every member on its own minibatch (vmapped)."""
     grad_fn = jax.value_and_grad(member.loss, has_aux=True)
 
     def step_member(params, opt_state, batch):
@@ -118,12 +133,47 @@ def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, reported
 
-    step_all = jax.vmap(step_member)
+    return jax.vmap(step_member)
+
+
+def _epoch_batches(member_keys, epoch_idx, n_train: int, batch_size: int) -> jax.Array:
+    """``[n_batches, M, B]`` row indices: each member its own permutation of the split."""
+    n_batches = n_train // batch_size
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, epoch_idx))(member_keys)
+    perms = jax.vmap(lambda k: jax.random.permutation(k, n_train))(keys)
+    return perms[:, : n_batches * batch_size].reshape(-1, n_batches, batch_size).swapaxes(0, 1)
+
+
+def _check_batches(batch_size: int, n_train: int) -> None:
+    if n_train // batch_size < 1:
+        raise PowerkitError(f"world_model.params.batch_size ({batch_size}) exceeds the {n_train} training transitions")
+
+
+def make_host_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch_size: int,
+                    n_train: int) -> Callable:
+    """An epoch fed from host memory: the same minibatches as ``make_epoch``, each gathered
+    on the host and stepped by one jitted program (for frames too large for the device)."""
+    _check_batches(batch_size, n_train)
+    step_all = jax.jit(_step_all(member, tx))
+    batches_fn = jax.jit(_epoch_batches, static_argnums=(2, 3))
+
+    def epoch(params, opt_state, member_keys, epoch_idx, data: HostRows):
+        reported = []
+        for idx in np.asarray(batches_fn(member_keys, epoch_idx, n_train, batch_size)):
+            params, opt_state, r = step_all(params, opt_state, data.batch(idx))
+            reported.append(r)
+        return params, opt_state, jnp.stack(reported).mean(0)
+
+    return epoch
+
+
+def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch_size: int, n_train: int) -> Callable:
+    """A pure epoch over all members: ``(params, opt_state, member_keys, epoch, data) -> ...``."""
+    _check_batches(batch_size, n_train)
+    step_all = _step_all(member, tx)
 
     def epoch(params, opt_state, member_keys, epoch_idx, data: DeviceRows | EncodedRows):
-        keys = jax.vmap(lambda k: jax.random.fold_in(k, epoch_idx))(member_keys)
-        perms = jax.vmap(lambda k: jax.random.permutation(k, n_train))(keys)
-        batches = perms[:, : n_batches * batch_size].reshape(-1, n_batches, batch_size).swapaxes(0, 1)
+        batches = _epoch_batches(member_keys, epoch_idx, n_train, batch_size)
 
         def body(carry, idx):  # idx [M, B]: each member its own minibatch
             params, opt_state = carry
@@ -146,6 +196,29 @@ def make_eval(member: WorldModelMember) -> Callable:
     return evaluate
 
 
+def make_host_eval(member: WorldModelMember, chunk: int = 4096) -> Callable:
+    """``make_eval`` over a split in host memory, ``chunk`` rows at a time (row-weighted mean)."""
+    loss = jax.jit(lambda params, batch: jax.vmap(lambda p: member.loss(p, batch)[1])(params))
+
+    def evaluate(params, data: HostRows):
+        total, rows = 0.0, 0
+        for start in range(0, data.size, chunk):
+            idx = np.arange(start, min(start + chunk, data.size))
+            total = total + loss(params, data.batch(idx)) * len(idx)
+            rows += len(idx)
+        return total / rows
+
+    return evaluate
+
+
+def feeds_from_host(member: WorldModelMember, feed: str, data: Transitions) -> bool:
+    """``host``: always; ``device``: never; ``auto``: when the frames exceed HOST_FEED_BYTES
+    (a member with ``encode`` trains on its encoded rows on the device)."""
+    if feed == "auto":
+        return getattr(member, "encode", None) is None and data.frames.nbytes > HOST_FEED_BYTES
+    return feed == "host"
+
+
 def member_keys_for(key: jax.Array, members: int) -> tuple[jax.Array, jax.Array]:
     """Per member: an init key and a data key. Member ``i`` depends only on ``split(key)[i]``."""
     keys = jax.random.split(key, members)
@@ -166,12 +239,19 @@ def train_members(
     """Train ``len(init_keys)`` members together; returns stacked params and per-epoch history."""
     tx = optax.adam(cfg.lr)
     params = init_ensemble(member, init_keys, example)
-    # ``encode`` sees one member's params: what it reads (fixed statistics) is the same in all.
-    first = jax.tree.map(lambda x: x[0], params)
-    train, val = training_rows(member, first, train_data), training_rows(member, first, val_data)
     opt_state = jax.vmap(tx.init)(params)
-    epoch_fn = jax.jit(make_epoch(member, tx, cfg.batch_size, train.size))
-    eval_fn = jax.jit(make_eval(member))
+    if feeds_from_host(member, cfg.feed, train_data):
+        if getattr(member, "encode", None) is not None:
+            raise PowerkitError("world_model.params.feed: host feeds raw rows, but this member trains on "
+                                "rows it encodes on the device; use feed: device")
+        train, val = HostRows(train_data), HostRows(val_data)
+        epoch_fn, eval_fn = make_host_epoch(member, tx, cfg.batch_size, train.size), make_host_eval(member)
+    else:
+        # ``encode`` sees one member's params: what it reads (fixed statistics) is the same in all.
+        first = jax.tree.map(lambda x: x[0], params)
+        train, val = training_rows(member, first, train_data), training_rows(member, first, val_data)
+        epoch_fn = jax.jit(make_epoch(member, tx, cfg.batch_size, train.size))
+        eval_fn = jax.jit(make_eval(member))
     history = []
     for e in range(cfg.epochs):
         params, opt_state, train_loss = epoch_fn(params, opt_state, data_keys, e, train)
