@@ -71,6 +71,12 @@ def powerkit_register(registry) -> None:
         description="PPO with a GRU actor-critic, trained inside the world-model ensemble.",
     )
     registry.add(
+        "agent", "ppo_online", params=RecurrentPPOParams,
+        factory="powerkit.agents.ppo.agent:make_ppo_agent",
+        requires={"real_env"},
+        description="The same GRU PPO trained online in the real env (the paper's online baseline; no dataset).",
+    )
+    registry.add(
         "agent", "bc", params=BCParams,
         factory="powerkit.agents.bc.agent:make_bc_agent",
         requires={"dataset"},

@@ -53,6 +53,8 @@ def stage_keys(data: dict) -> dict[str, str]:
     computes them; a manifest without a world_model section has no world_models key)."""
     from powerkit.stages import DatasetStage, WorldModelsStage
 
+    if data.get("dataset") is None:
+        return {}
     keys = {"dataset": dataset_key(data, DatasetStage.version)}
     if data.get("world_model") is not None:
         keys["world_models"] = world_models_key(data, keys["dataset"], WorldModelsStage.version)

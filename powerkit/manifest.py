@@ -126,7 +126,8 @@ class Manifest(BaseModel):
     )
     seed: int = Field(0, description="Root PRNG seed of the run.")
     env: StageSpec
-    dataset: StageSpec
+    dataset: StageSpec | None = Field(
+        None, description="The transitions to learn from; needed by every agent but those that train online.")
     world_model: WorldModelStage | None = Field(
         None, description="The world-model ensemble; needed by agents that train in world models.")
     sampler: StageSpec | None = Field(
@@ -367,8 +368,13 @@ def validate_manifest(
 
 
 # Optional manifest sections, and what an agent must require to use each.
-OPTIONAL_SECTIONS = {"world_model": ("world_models", "an ensemble to train in, e.g. {plugin: mlp}"),
-                     "sampler": ("sampler", "which member each episode runs in, e.g. {plugin: dr}")}
+OPTIONAL_SECTIONS = {
+    "dataset": ("dataset", "learns from a dataset and needs a dataset section: e.g. {plugin: curated}"),
+    "world_model": ("world_models", "trains in world models and needs a world_model section: an ensemble "
+                                    "to train in, e.g. {plugin: mlp}"),
+    "sampler": ("sampler", "trains in world models and needs a sampler section: which member each episode "
+                           "runs in, e.g. {plugin: dr}"),
+}
 
 
 def _requires_problems(manifest: Manifest, agent: Component) -> tuple[list[tuple[Loc, str]], list[str]]:
@@ -378,8 +384,7 @@ def _requires_problems(manifest: Manifest, agent: Component) -> tuple[list[tuple
     for section, (need, what) in OPTIONAL_SECTIONS.items():
         present = getattr(manifest, section) is not None
         if need in agent.requires and not present:
-            problems.append(((section,), f"agent '{agent.name}' trains in world models and needs a {section} "
-                                         f"section: {what}"))
+            problems.append(((section,), f"agent '{agent.name}' {what}"))
         elif present and need not in agent.requires:
             warnings.append(f"{section}: agent '{agent.name}' does not use {need.replace('_', ' ')} "
                             f"(it requires: {', '.join(sorted(agent.requires)) or 'nothing'}); the section is ignored")

@@ -214,6 +214,9 @@ class Registry:
         if unknown:
             raise PluginError(f"{where}: agent '{name}': unknown requires {unknown} "
                               f"(choose from: {', '.join(AGENT_NEEDS)})")
+        if "world_models" in needs and "dataset" not in needs:
+            raise PluginError(f"{where}: agent '{name}': world models are trained on a dataset, "
+                              "so requires with 'world_models' needs 'dataset' too")
         if "sampler" in needs and "world_models" not in needs:
             raise PluginError(f"{where}: agent '{name}': a sampler chooses world-model members, "
                               "so requires with 'sampler' needs 'world_models' too")

@@ -123,6 +123,9 @@ class Dataset:
 class DatasetStage(Stage):
     name, files, version = "dataset", ("dataset.npz",), 2  # 2: frames once, episode ids, timeouts
 
+    def needed(self):
+        return "dataset" in self.resolved.requires
+
     def cache_key(self, keys):
         return dataset_key(self.resolved.data, self.version)
 

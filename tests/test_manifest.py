@@ -121,7 +121,9 @@ def test_list_items_are_addressed_by_index(write, registry):
 
 def test_missing_stage(write, registry):
     text = VALID.replace("dataset:\n  plugin: curated\n  params: {transitions: 2000, checkpoints: 4}\n", "")
-    assert problems_of(write(text), registry) == ["dataset: field required"]
+    # The POWER agent learns from a dataset: the section it needs is named, with an example.
+    assert problems_of(write(text), registry) == [
+        "dataset: agent 'ppo_rnn' learns from a dataset and needs a dataset section: e.g. {plugin: curated}"]
 
 
 def test_stage_that_is_not_a_mapping(write, registry):
@@ -422,6 +424,6 @@ def test_a_section_the_agent_does_not_use_is_a_warning_not_a_problem(write, offl
 
 def test_json_schema_does_not_require_the_optional_sections(registry):
     schema = manifest_json_schema(registry)
-    assert {"world_model", "sampler"} <= set(schema["properties"])
-    assert not {"world_model", "sampler"} & set(schema.get("required", []))
-    assert {"env", "dataset", "agent", "evaluate"} <= set(schema["required"])
+    assert {"dataset", "world_model", "sampler"} <= set(schema["properties"])
+    assert not {"dataset", "world_model", "sampler"} & set(schema.get("required", []))
+    assert {"env", "agent", "evaluate"} <= set(schema["required"])

@@ -86,3 +86,23 @@ def test_an_mlp_member_refuses_host_feed(random_cartpole_data, cartpole_env):
     wm = make_mlp_world_model(MLPWorldModelParams(hidden_sizes=[8], epochs=1, feed="host"))
     with pytest.raises(PowerkitError, match="feed: device"):
         wm.train(StubContext(cartpole_env, jax.random.PRNGKey(0)), random_cartpole_data, EnsembleSpec(members=2))
+
+
+def test_online_ppo_needs_no_dataset_and_trains_in_the_real_env(tmp_path):
+    resolved = load_manifest(TINY, overrides=["dataset=null", "world_model=null", "sampler=null",
+                                              "agent.plugin=ppo_online", "agent.params.total_timesteps=4096",
+                                              "agent.params.log_chunks=2", "evaluate.curve_episodes=2"])
+    assert resolved.requires == {"real_env"} and not resolved.warnings
+    run = run_pipeline(resolved, out=tmp_path / "online", show_progress=False, cache=None)
+    r = results(run)
+    assert set(r["timings_s"]) == {"agent", "evaluate"} and "dataset" not in r
+    assert not (run / "dataset.npz").exists()
+    assert r["agent"]["env_steps"] == 4096 and len(r["agent"]["curve"]["real_return"]) == 2
+    assert r["eval"]["episodes"] == 20
+
+
+def test_a_world_model_agent_without_a_dataset_section_is_a_manifest_error():
+    from powerkit.manifest import ManifestError
+
+    with pytest.raises(ManifestError, match=r"dataset: agent 'ppo_rnn' learns from a dataset"):
+        load_manifest(TINY, overrides=["dataset=null"])
