@@ -10,11 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from powerkit.agents.policy import Policy
+from powerkit.agents.policy import ActorCriticPolicy, Policy
 from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
 from powerkit.agents.ppo.networks import build_network
 from powerkit.agents.ppo.train import make_ppo, train_ppo
-from powerkit.agents.policy import ActorCriticPolicy
 from powerkit.data.params import CuratedDatasetParams
 from powerkit.data.transitions import Transitions, frames_once
 from powerkit.evaluate.episodes import real_env_episodes
