@@ -114,6 +114,7 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
         {
             "kind": c.kind, "name": c.name, "distribution": c.distribution,
             "version": c.version, "description": c.description,
+            **({"requires": sorted(c.requires)} if c.kind == "agent" else {}),
         }
         for c in registry.components()
     ]
@@ -134,7 +135,9 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
         # Names are copied into manifests: never cut them; the description wraps instead.
         table = Table(*(Column(c, no_wrap=c != "description", min_width=len(c)) for c in columns))
         for row in rows:
-            table.add_row(*(row[k] for k in columns))
+            # What an agent needs decides which manifest sections it reads: show it.
+            needs = f" (requires: {', '.join(row['requires'])})" if "requires" in row else ""
+            table.add_row(*(row[k] + (needs if k == "description" else "") for k in columns))
         Console().print(table)
     # Warnings go to stderr in both modes, so `--json | jq` still parses and a user
     # looking at a terminal still sees them.
