@@ -35,58 +35,71 @@ def stage_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def cartpole_env():
-    from powerkit.config import GymnaxEnvParams
     from powerkit.envs.gymnax_env import make_env
+    from powerkit.envs.params import GymnaxEnvParams
 
     return make_env(GymnaxEnvParams())
 
 
-class UniformNet:
-    """The actor-critic interface (``apply``, ``initial_hidden``) with a uniform policy."""
+class UniformPolicy:
+    """A ``Policy`` that samples uniformly from the env's action distribution (zero logits)."""
 
     def __init__(self, env):
         self.env = env
 
-    def apply(self, params, hidden, inputs):
-        import jax.numpy as jnp
-
-        obs, _ = inputs
-        spec = self.env.action_spec
-        pi = spec.distribution(jnp.zeros(obs.shape[:-1] + (spec.size,)))
-        return hidden, pi, jnp.zeros(obs.shape[:-1])
-
-    def initial_hidden(self, n):
+    def initial_carry(self, n):
         import jax.numpy as jnp
 
         return jnp.zeros((n, 0))
+
+    def act(self, params, carry, obs, key, deterministic=False):
+        import jax.numpy as jnp
+
+        spec = self.env.action_spec
+        pi = spec.distribution(jnp.zeros(obs.shape[:1] + (spec.size,)))
+        return (pi.mode() if deterministic else pi.sample(seed=key)), carry
+
+
+def curated_transitions(rows, env_id, source):
+    """Collected ``[T, N]`` rows as curation stores them: env-major, each observation once
+    (``frames_once``), with episode ids and timeouts where an episode was cut."""
+    import numpy as np
+
+    from powerkit.data.curation import env_major
+    from powerkit.data.transitions import Transitions, frames_once
+
+    flat = env_major(rows)
+    links = flat["links"]
+    cut = ~(flat["terminated"] | flat["truncated"] | links)  # a window's end: the episode goes on unrecorded
+    frames, obs_index, next_index = frames_once(flat["obs"].astype(np.float32), flat["next_obs"].astype(np.float32),
+                                                links)
+    return Transitions(
+        frames=frames, obs_index=obs_index, next_index=next_index, action=flat["action"].astype(np.int32),
+        reward=flat["reward"].astype(np.float32), terminated=flat["terminated"].astype(bool),
+        timeout=(flat["truncated"] | cut).astype(bool), episode_id=flat["episode_id"].astype(np.int64),
+        start_index=obs_index[flat["is_start"]], env_id=env_id, source=source,
+    )
 
 
 @pytest.fixture(scope="session")
 def random_cartpole_data(cartpole_env):
     """20k CartPole transitions from a uniformly random policy (no PPO: fast, broad states)."""
     import jax
-    import jax.numpy as jnp
-    import numpy as np
 
     from powerkit.data.curation import collect
-    from powerkit.data.transitions import Transitions
 
     env = cartpole_env
-    rows = jax.device_get(jax.jit(lambda k: collect(env, UniformNet(env), None, k, 64, 320))(jax.random.PRNGKey(0)))
-    flat = {k: np.swapaxes(v, 0, 1).reshape(-1, *v.shape[2:]) for k, v in rows.items()}
-    return Transitions(
-        obs=flat["obs"], action=flat["action"].astype(np.int32), reward=flat["reward"],
-        next_obs=flat["next_obs"], terminated=flat["terminated"], start_obs=flat["obs"][flat["is_start"]],
-        env_id="CartPole-v1", source="random policy",
-    )
+    rows = jax.device_get(jax.jit(lambda k: collect(env, UniformPolicy(env), None, k, 64, 320))(jax.random.PRNGKey(0)))
+    return curated_transitions(rows, "CartPole-v1", "random policy")
 
 
 class StubContext:
     """The parts of a pipeline StageContext that stage factories use, without a run dir."""
 
-    def __init__(self, env, key):
+    def __init__(self, env, key, registry=None):
         self.env = env
         self.key = key
+        self.registry = registry
         self.logged = []
 
     def progress_callback(self, stage, total):
@@ -101,10 +114,10 @@ def trained_ensemble(cartpole_env, random_cartpole_data):
     """A 3-member ensemble trained on random-policy CartPole data (shared by several tests)."""
     import jax
 
-    from powerkit.config import MLPWorldModelParams
     from powerkit.manifest import EnsembleSpec
-    from powerkit.worldmodels.train import train_mlp_ensemble
+    from powerkit.worldmodels.mlp import make_mlp_world_model
+    from powerkit.worldmodels.params import MLPWorldModelParams
 
     params = MLPWorldModelParams(hidden_sizes=[128, 128], epochs=6, batch_size=128)
     ctx = StubContext(cartpole_env, jax.random.PRNGKey(1))
-    return train_mlp_ensemble(params, EnsembleSpec(members=3), ctx, random_cartpole_data)
+    return make_mlp_world_model(params).train(ctx, random_cartpole_data, EnsembleSpec(members=3))

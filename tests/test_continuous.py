@@ -34,6 +34,11 @@ def test_dataset_keeps_continuous_actions_inside_the_box(pendulum_run):
     assert data.action.dtype == np.float32 and data.action.shape == (len(data), 1)
     assert data.action.min() >= -2.0 and data.action.max() <= 2.0
     assert data.action.std() > 0.3  # behaviour policies explore, they are not stuck at one torque
+    # Pendulum never terminates: every episode ends at the time limit or where collection cut it.
+    from tests.test_transitions import assert_episodes_consistent
+
+    assert_episodes_consistent(data)
+    assert not data.terminated.any() and data.timeout.any()
 
 
 def test_continuous_pipeline_reports_finite_returns(pendulum_run):

@@ -27,6 +27,20 @@ def test_patience_stops_after_intervals_without_improvement():
     assert no_patience.best_step == 0 and "trained to the end" in no_patience.reason
 
 
+class AlwaysLeft:
+    """A ``Policy`` that always pushes left (no carry)."""
+
+    def initial_carry(self, n):
+        import jax.numpy as jnp
+
+        return jnp.zeros((n, 0))
+
+    def act(self, params, carry, obs, key, deterministic):
+        import jax.numpy as jnp
+
+        return jnp.zeros(obs.shape[0], jnp.int32), carry
+
+
 def test_holdout_rollout_returns_are_each_members_own_episode_returns():
     """Two synthetic hold-out members: one keeps the pole up (every step until the time
     limit earns reward 1), one knocks it over on the first step (return 1). The evaluator
@@ -36,27 +50,34 @@ def test_holdout_rollout_returns_are_each_members_own_episode_returns():
 
     from powerkit.envs.spaces import ActionSpec
     from powerkit.envs.termination import cartpole_terminated
-    from powerkit.evaluate.holdout import model_episodes
+    from powerkit.evaluate.episodes import run_episodes
+    from powerkit.evaluate.holdout import make_holdout_evaluator
     from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
-    from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, Normalizer, init_layers
+    from powerkit.worldmodels.mlp import MLPMember, MLPParams, Normalizer, init_layers
 
-    spec = MLPSpec(4, ActionSpec(discrete=True, size=2), (8,), "relu")
-    layers = init_layers(spec, jax.random.split(jax.random.PRNGKey(0), 2))
+    member = MLPMember((4,), ActionSpec(discrete=True, size=2), (8,), "relu")
+    layers = jax.vmap(lambda k: init_layers(member, k))(jax.random.split(jax.random.PRNGKey(0), 2))
     # Output = the last bias alone; targets are (Δobs, reward) = mean + std * output.
     layers[-1] = {"w": jnp.zeros_like(layers[-1]["w"]),
                   "b": jnp.array([[0.0, 0, 0, 0, 0], [10.0, 10, 10, 10, 0]])}
-    params = EnsembleParams(layers, Normalizer(jnp.zeros(4), jnp.ones(4)),
-                            Normalizer(jnp.array([0.0, 0, 0, 0, 1]), jnp.ones(5)))
+    # Every leaf is stacked per member, the normalisers too (copied).
+    params = MLPParams(layers, Normalizer(jnp.zeros((2, 4)), jnp.ones((2, 4))),
+                       Normalizer(jnp.tile(jnp.array([0.0, 0, 0, 0, 1]), (2, 1)), jnp.ones((2, 5))))
     start = jnp.zeros((4, 4))
-    env = WorldModelEnv(spec, WorldModelEnvParams(params, start), cartpole_terminated, 20, None, None)
+    env = WorldModelEnv(member, WorldModelEnvParams(params, start), cartpole_terminated, 20, None, None)
+    policy = AlwaysLeft()
 
-    def always_left(carry, obs, key):
-        return jnp.zeros(obs.shape[0], jnp.int32), carry
-
-    returns = [np.asarray(model_episodes(env, env.default_params, always_left, (), jax.random.PRNGKey(m), m, 3))
-               for m in (0, 1)]
+    returns = np.asarray(make_holdout_evaluator(env, policy, 3)(None, jax.random.PRNGKey(0)))
+    assert returns.shape == (2,)  # one mean return per hold-out member
     np.testing.assert_allclose(returns[0], 20.0)  # alive until the 20-step limit
     np.testing.assert_allclose(returns[1], 1.0)  # x jumps to 10 > 2.4: over after one step
+    # Every single episode, not only the means: member m's episodes are m's own.
+    for m, expected in [(0, 20.0), (1, 1.0)]:
+        reset = jax.vmap(lambda k: env.reset_to_member(k, m))
+        episode_returns, lengths = run_episodes(reset, jax.vmap(env.step), env.action_spec, env.max_steps, policy,
+                                                None, jax.random.PRNGKey(m), 3, True)
+        np.testing.assert_allclose(episode_returns, expected)
+        np.testing.assert_allclose(lengths, expected)
     stop = EarlyStopping(EarlyStoppingSpec(watch="holdout_lcb"))
-    stop.observe(1, np.array([r.mean() for r in returns]))
+    stop.observe(1, returns)
     assert stop.curve[0]["mean"] == 10.5 and stop.curve[0]["std"] == 9.5

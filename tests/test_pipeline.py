@@ -28,7 +28,7 @@ def results(run_dir: Path) -> dict:
 def test_run_directory_holds_every_output(tiny_run):
     names = {p.name for p in tiny_run.iterdir()}
     assert {"manifest.yaml", "metrics.jsonl", "results.json", "dataset.npz", "ensemble.msgpack",
-            "agent.msgpack", "tensorboard"} <= names
+            "world_models.json", "agent.msgpack", "agent.json", "stages.json", "tensorboard"} <= names
     assert any(p.name.startswith("events.out.tfevents") for p in (tiny_run / "tensorboard").iterdir())
     stages = {json.loads(line)["stage"] for line in (tiny_run / "metrics.jsonl").read_text().splitlines()}
     assert {"dataset", "world_model", "agent", "evaluate"} <= stages
@@ -58,14 +58,14 @@ def test_agent_trained_only_in_world_models_beats_random_in_the_real_env(tiny_ru
 
 
 def test_a_crashed_run_resumes_and_matches_an_uninterrupted_one(tiny_run, tmp_path, monkeypatch):
-    import powerkit.agents.ppo.power as power
+    from powerkit.agents.ppo.agent import PPOAgent
 
     def crash(*args, **kwargs):
         raise RuntimeError("simulated crash in the agent stage")
 
     out = tmp_path / "resumed"
     with monkeypatch.context() as m:
-        m.setattr(power, "train_power_agent", crash)
+        m.setattr(PPOAgent, "train", crash)
         with pytest.raises(RuntimeError, match="simulated crash"):
             run_pipeline(load_manifest(TINY, registry=load_registry()), out=out, show_progress=False, cache=None)
     stages = json.loads((out / "stages.json").read_text())
@@ -79,6 +79,26 @@ def test_a_crashed_run_resumes_and_matches_an_uninterrupted_one(tiny_run, tmp_pa
         r.pop("timings_s")
     # Same manifest and seed: the same numbers.
     assert a == b
+
+
+def test_curated_dataset_stores_each_observation_once_and_keeps_whole_episodes(tiny_run):
+    """The tiny pipeline's curated dataset (5 behaviour policies × 64 envs, shuffled rows):
+    every row carries its episode and whether it was cut, each episode's rows are consistent,
+    and each observation is stored once (frames_once)."""
+    from powerkit.data.transitions import Transitions
+    from tests.test_transitions import assert_each_observation_stored_once, assert_episodes_consistent
+
+    data = Transitions.load(tiny_run / "dataset.npz")
+    assert len(data) == 20000 and data.obs_shape == (4,)
+    assert_episodes_consistent(data)
+    assert_each_observation_stored_once(data)
+    assert data.terminated.any() and data.timeout.any()
+    # The rows were shuffled at transition level: collection order is not the stored order.
+    assert not (np.diff(data.obs_index) > 0).all()
+    # Episodes start at reset states: the start frames are exactly the episodes' first rows' s.
+    order = np.argsort(data.obs_index)
+    first = np.r_[True, data.episode_id[order][1:] != data.episode_id[order][:-1]]
+    assert sorted(data.start_index.tolist()) == sorted(data.obs_index[order][first].tolist())
 
 
 def test_another_sampler_reuses_the_cached_dataset_and_ensemble(tiny_run, stage_cache, tmp_path):
@@ -126,8 +146,8 @@ def test_out_dir_of_an_attempt_that_finished_no_stage_takes_the_fixed_manifest(t
 def test_file_dataset_reloads_a_saved_dataset(tiny_run, cartpole_env):
     import jax
 
-    from powerkit.config import FileDatasetParams
     from powerkit.data.files import load_dataset
+    from powerkit.data.params import FileDatasetParams
     from powerkit.data.transitions import Transitions
     from tests.conftest import StubContext
 

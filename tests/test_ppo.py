@@ -3,8 +3,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
+from powerkit.agents.ppo.networks import FeedForwardActorCritic, RecurrentActorCritic, build_network
+from powerkit.agents.ppo.params import CurationPPOParams, RecurrentPPOParams
 from powerkit.agents.ppo.train import plan_ppo, train_ppo
-from powerkit.config import CurationPPOParams, RecurrentPPOParams
 from powerkit.errors import PowerkitError
 import pytest
 
@@ -19,15 +20,16 @@ def test_plan_rounds_up_to_whole_chunks_and_checks_minibatches():
 
 def test_feed_forward_ppo_learns_real_cartpole(cartpole_env):
     cfg = CurationPPOParams(total_timesteps=60_000, lr=2.5e-3).model_copy(update={"log_chunks": 3})
-    res = train_ppo(cfg, GymnaxBatchEnv(cartpole_env, cfg.num_envs), jax.random.PRNGKey(0), recurrent=False)
+    env = GymnaxBatchEnv(cartpole_env, cfg.num_envs)
+    network = build_network(cfg, env)
+    assert isinstance(network, FeedForwardActorCritic)  # CurationPPOParams.network: "mlp"
+    res = train_ppo(cfg, env, jax.random.PRNGKey(0), network=network)
     returns = [h["episode_return_mean"] for h in res.history]
     # Random play scores ~22; PPO must clearly improve within 60k steps.
     assert returns[-1] > 100, returns
 
 
 def test_gru_hidden_state_resets_at_episode_starts():
-    from powerkit.agents.ppo.networks import RecurrentActorCritic
-
     from powerkit.envs.spaces import ActionSpec
 
     net = RecurrentActorCritic(action=ActionSpec(discrete=True, size=2), hidden_size=8)
@@ -45,15 +47,13 @@ def test_gru_hidden_state_resets_at_episode_starts():
 
 
 def test_seeds_vmapped_and_looped_train_the_same_independent_agents(cartpole_env):
-    from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
-    from powerkit.agents.ppo.train import train_ppo
-    from powerkit.config import RecurrentPPOParams
-
     cfg = RecurrentPPOParams(num_envs=4, num_steps=16, total_timesteps=4 * 16 * 4, log_chunks=2, hidden_size=16)
     env = GymnaxBatchEnv(cartpole_env, cfg.num_envs)
     key = jax.random.PRNGKey(3)
-    vmapped = train_ppo(cfg, env, key, recurrent=True, seeds=2, vmap_seeds=True)
-    looped = train_ppo(cfg, env, key, recurrent=True, seeds=2, vmap_seeds=False)
+    network = build_network(cfg, env)
+    assert isinstance(network, RecurrentActorCritic)  # RecurrentPPOParams.network: "gru"
+    vmapped = train_ppo(cfg, env, key, network=network, seeds=2, vmap_seeds=True)
+    looped = train_ppo(cfg, env, key, network=network, seeds=2, vmap_seeds=False)
     for a, b in zip(jax.tree.leaves(vmapped.params), jax.tree.leaves(looped.params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     # The seeds are different agents, and a seed's params are the single-seed layout.
@@ -66,12 +66,13 @@ def test_seeds_vmapped_and_looped_train_the_same_independent_agents(cartpole_env
 def test_normalize_obs_lets_ppo_reach_the_mountain_car_flag():
     # MountainCar's velocity spans ±0.07: unscaled, this PPO stays at -200 (never reaches
     # the flag) however long it trains; with the observation space's bounds it learns.
-    from powerkit.config import GymnaxEnvParams
     from powerkit.envs.gymnax_env import make_env
+    from powerkit.envs.params import GymnaxEnvParams
 
     env = make_env(GymnaxEnvParams(env_id="MountainCar-v0"))
     cfg = CurationPPOParams(total_timesteps=1_200_000, normalize_obs=True).model_copy(update={"log_chunks": 4})
-    res = train_ppo(cfg, GymnaxBatchEnv(env, cfg.num_envs), jax.random.PRNGKey(0), recurrent=False)
+    batch_env = GymnaxBatchEnv(env, cfg.num_envs)
+    res = train_ppo(cfg, batch_env, jax.random.PRNGKey(0), network=build_network(cfg, batch_env))
     returns = [h["episode_return_mean"] for h in res.history]
     # Measured: -117 after 1.2M steps (seeds 1 and 2 pass too); unscaled, -200 throughout.
     assert returns[-1] > -170, returns  # every episode that times out scores -200

@@ -5,9 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from powerkit.agents.ppo.train import make_network
-from powerkit.config import CurationPPOParams, GymnaxEnvParams
+from powerkit.agents.ppo.networks import build_network
+from powerkit.agents.ppo.params import CurationPPOParams
 from powerkit.envs.gymnax_env import make_env
+from powerkit.envs.params import GymnaxEnvParams
 from powerkit.envs.spaces import ActionSpec, ObsScale
 
 
@@ -53,8 +54,8 @@ def test_obs_scale_maps_finite_bounds_to_unit_interval_and_leaves_unbounded_dims
 
 def test_normalize_obs_feeds_the_network_scaled_observations():
     env = make_env(GymnaxEnvParams(env_id="MountainCar-v0"))
-    plain = make_network(CurationPPOParams(), env, recurrent=False)
-    scaled = make_network(CurationPPOParams(normalize_obs=True), env, recurrent=False)
+    plain = build_network(CurationPPOParams(), env)  # network: "mlp", the feed-forward actor-critic
+    scaled = build_network(CurationPPOParams(normalize_obs=True), env)
     assert plain.obs_scale is None and scaled.obs_scale == env.obs_scale
     obs = jnp.array([[[-0.5, 0.01], [0.3, -0.06]]])  # [T=1, B=2, D]
     inputs = (obs, jnp.zeros((1, 2), bool))

@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from powerkit.envs.termination import termination_fn_for
+from powerkit.envs.termination import termination_for
 
 
 def random_states(env, params, key, n):
@@ -35,6 +35,17 @@ def test_rule_on_observations_matches_the_env_on_states(env_id, field, scale):
     states = states.replace(**{field: spread}) if hasattr(states, "replace") else states._replace(**{field: spread})
     obs = jax.vmap(lambda s: env.get_obs(s, params))(states)
     expected = np.asarray(jax.vmap(lambda s: env.is_terminated(s, params))(states))
-    got = np.asarray(termination_fn_for(env_id)(obs))
+    got = np.asarray(termination_for(env_id)(obs))  # the registered `termination` component
     assert expected.any() and (~expected).any()  # the test sees both outcomes
     np.testing.assert_array_equal(got, expected)
+
+
+def test_rules_are_registry_components_and_an_unknown_env_has_none():
+    from powerkit.envs.termination import cartpole_terminated, never_terminates
+    from powerkit.registry import load_registry
+
+    registry = load_registry()
+    assert {"CartPole-v1", "Acrobot-v1", "MountainCar-v0", "Pendulum-v1"} <= set(registry.names("termination"))
+    assert termination_for("CartPole-v1", registry) is cartpole_terminated
+    assert termination_for("Pendulum-v1", registry) is never_terminates
+    assert termination_for("NoSuchEnv-v0", registry) is None

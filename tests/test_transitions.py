@@ -1,13 +1,13 @@
 import numpy as np
 import pytest
 
-from powerkit.data.transitions import Transitions
+from powerkit.data.transitions import FORMAT_VERSION, Transitions, frames_once
 from powerkit.errors import PowerkitError
 
 
 def small(n=10, d=4):
     rng = np.random.default_rng(0)
-    return Transitions(
+    return Transitions.from_arrays(
         obs=rng.normal(size=(n, d)).astype(np.float32), action=rng.integers(0, 2, n).astype(np.int32),
         reward=np.ones(n, np.float32), next_obs=rng.normal(size=(n, d)).astype(np.float32),
         terminated=rng.random(n) < 0.1, start_obs=rng.normal(size=(3, d)).astype(np.float32),
@@ -19,12 +19,30 @@ def test_round_trip_keeps_every_array_and_field(tmp_path):
     data = small()
     path = data.save(tmp_path / "d.npz")
     back = Transitions.load(path)
-    for key in ("obs", "action", "reward", "next_obs", "terminated", "start_obs"):
+    for key in ("obs", "action", "reward", "next_obs", "terminated", "start_obs",
+                "frames", "obs_index", "next_index", "timeout", "episode_id", "start_index"):
         np.testing.assert_array_equal(getattr(back, key), getattr(data, key))
     assert (back.env_id, back.source, back.behavior_returns) == ("CartPole-v1", "test", [1.0, 2.0])
+    assert back.obs_shape == data.obs_shape == (4,)
     # No pickled objects: numpy reads it back with pickling disabled.
     with np.load(path, allow_pickle=False) as f:
-        assert set(f.files) >= {"obs", "start_obs"}
+        assert set(f.files) >= {"frames", "obs_index", "next_index", "start_index", "episode_id", "timeout"}
+        assert int(f["format_version"]) == FORMAT_VERSION == 2
+
+
+def test_version_1_files_still_load(tmp_path):
+    """A file of the first format (obs and next_obs stored apart, no episodes) reads back
+    with every row's arrays, no timeouts and one episode id per row."""
+    data = small()
+    path = tmp_path / "v1.npz"
+    np.savez(path, obs=data.obs, action=data.action, reward=data.reward, next_obs=data.next_obs,
+             terminated=data.terminated, start_obs=data.start_obs, env_id=np.str_("CartPole-v1"),
+             source=np.str_("old"), behavior_returns=np.asarray([3.0]))
+    back = Transitions.load(path)
+    for key in ("obs", "action", "reward", "next_obs", "terminated", "start_obs"):
+        np.testing.assert_array_equal(getattr(back, key), getattr(data, key))
+    assert not back.timeout.any() and len(np.unique(back.episode_id)) == len(back)
+    assert (back.env_id, back.source, back.behavior_returns) == ("CartPole-v1", "old", [3.0])
 
 
 def test_missing_file_names_the_path(tmp_path):
@@ -48,7 +66,7 @@ def test_corrupt_file_is_a_clear_error(tmp_path):
 def file_ctx(action_spec):
     from types import SimpleNamespace
 
-    return SimpleNamespace(env=SimpleNamespace(env_id="CartPole-v1", obs_dim=4, action_spec=action_spec))
+    return SimpleNamespace(env=SimpleNamespace(env_id="CartPole-v1", obs_shape=(4,), action_spec=action_spec))
 
 
 @pytest.mark.parametrize("action, message", [
@@ -58,8 +76,8 @@ def file_ctx(action_spec):
 def test_file_dataset_whose_actions_do_not_fit_the_env_is_refused(tmp_path, action, message):
     import dataclasses
 
-    from powerkit.config import FileDatasetParams
     from powerkit.data.files import load_dataset
+    from powerkit.data.params import FileDatasetParams
     from powerkit.envs.spaces import ActionSpec
 
     path = dataclasses.replace(small(), action=action).save(tmp_path / "d.npz")
@@ -73,14 +91,14 @@ def test_file_dataset_whose_actions_do_not_fit_the_env_is_refused(tmp_path, acti
 def test_file_dataset_with_nan_rows_is_refused(tmp_path):
     import dataclasses
 
-    from powerkit.config import FileDatasetParams
     from powerkit.data.files import load_dataset
+    from powerkit.data.params import FileDatasetParams
     from powerkit.envs.spaces import ActionSpec
 
     data = small()
-    next_obs = data.next_obs.copy()
-    next_obs[[2, 5], 1] = np.nan
-    path = dataclasses.replace(data, next_obs=next_obs).save(tmp_path / "d.npz")
+    frames = data.frames.copy()
+    frames[data.next_index[[2, 5]], 1] = np.nan  # the s' of rows 2 and 5 (frames of their own here)
+    path = dataclasses.replace(data, frames=frames).save(tmp_path / "d.npz")
     with pytest.raises(PowerkitError, match="'next_obs' has 2 rows with NaN or inf"):
         load_dataset(FileDatasetParams(path=str(path)), file_ctx(ActionSpec(discrete=True, size=2)))
 
@@ -93,9 +111,16 @@ def test_missing_arrays_are_named(tmp_path):
 
 
 def test_mismatched_lengths_are_rejected():
+    import dataclasses
+
     data = small()
     with pytest.raises(PowerkitError, match="'reward' has 9 rows"):
-        Transitions(data.obs, data.action, data.reward[:-1], data.next_obs, data.terminated, data.start_obs)
+        Transitions.from_arrays(data.obs, data.action, data.reward[:-1], data.next_obs, data.terminated,
+                                data.start_obs)
+    with pytest.raises(PowerkitError, match="'episode_id' has 9 rows"):
+        dataclasses.replace(data, episode_id=data.episode_id[:-1])
+    with pytest.raises(PowerkitError, match="'next_index' points outside the 23 stored observations"):
+        dataclasses.replace(data, next_index=data.next_index + 5)
 
 
 def test_save_is_atomic_and_leaves_no_temp_files(tmp_path):
@@ -121,6 +146,7 @@ def test_subsample_is_a_fixed_transition_level_part_that_keeps_start_states():
     rows = {tuple(o) + (a,) + tuple(n) for o, a, n in zip(data.obs, data.action, data.next_obs)}
     assert all(tuple(o) + (a,) + tuple(n) in rows for o, a, n in zip(part.obs, part.action, part.next_obs))
     np.testing.assert_array_equal(part.start_obs, data.start_obs)
+    assert part.frames is data.frames  # rows over the same frames: no observation copied
     assert "5% of 200 transitions" in part.source
     assert data.subsample(100, seed=0) is data
 
@@ -131,3 +157,72 @@ def test_continuous_actions_round_trip_as_float_rows(tmp_path):
     back = Transitions.load(cont.save(tmp_path / "c.npz"))
     assert back.action.dtype == np.float32 and back.action.shape == (10, 1)
     np.testing.assert_array_equal(back.action, cont.action)
+
+
+def test_frames_once_stores_a_linked_next_observation_as_the_next_rows_frame():
+    """Two episodes (3 and 2 rows) in collection order: within an episode s' of a row is s of
+    the next, so it is stored once; each episode's last s' has a frame of its own."""
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(5, 4)).astype(np.float32)
+    next_obs = np.concatenate([obs[1:3], rng.normal(size=(1, 4)), obs[4:5], rng.normal(size=(1, 4))]).astype(np.float32)
+    links = np.array([True, True, False, True, False])
+    frames, obs_index, next_index = frames_once(obs, next_obs, links)
+    assert len(frames) == 5 + 2  # every s once, plus the two episode ends' s'
+    np.testing.assert_array_equal(obs_index, np.arange(5))
+    np.testing.assert_array_equal(next_index[links], obs_index[1:][links[:-1]])  # no copy
+    assert len({*next_index[~links]} & {*obs_index}) == 0
+    np.testing.assert_array_equal(frames[obs_index], obs)
+    np.testing.assert_array_equal(frames[next_index], next_obs)
+    # A link whose two observations differ is dropped: s' keeps its own value.
+    broken = next_obs.copy()
+    broken[0] += 1.0
+    frames, obs_index, next_index = frames_once(obs, broken, links)
+    assert len(frames) == 5 + 3 and next_index[0] >= 5
+    np.testing.assert_array_equal(frames[next_index], broken)
+
+
+def assert_each_observation_stored_once(data: Transitions) -> None:
+    """Collection order is the order of ``obs_index`` (curation lays ``s`` frames out in it
+    before shuffling the rows): a row that does not end its episode has as ``s'`` the very
+    frame of the next row's ``s``, so the frames are the rows' ``s`` plus one ``s'`` per episode."""
+    order = np.argsort(data.obs_index, kind="stable")
+    np.testing.assert_array_equal(data.obs_index[order], np.arange(len(data)))
+    ends = (data.terminated | data.timeout)[order]
+    same_episode = data.episode_id[order][1:] == data.episode_id[order][:-1]
+    np.testing.assert_array_equal(same_episode, ~ends[:-1])  # an episode goes on exactly until its end
+    linked = order[:-1][~ends[:-1]]
+    np.testing.assert_array_equal(data.next_index[linked], data.obs_index[order[1:][~ends[:-1]]])
+    assert len(data.frames) == len(data) + len(np.unique(data.episode_id))
+
+
+def assert_episodes_consistent(data: Transitions) -> None:
+    """Every row has an episode; the rows of an episode are consecutive in collection order,
+    and at most one of them is terminated or a timeout: the last one."""
+    assert data.episode_id.shape == data.timeout.shape == (len(data),)
+    assert data.episode_id.dtype == np.int64 and data.timeout.dtype == bool
+    order = np.argsort(data.obs_index, kind="stable")  # collection order
+    episode = data.episode_id[order]
+    assert (np.diff(episode) >= 0).all()  # an episode's rows are not interleaved with another's
+    ends = (data.terminated | data.timeout)[order]
+    per_episode = np.bincount(episode - episode.min(), weights=ends)
+    assert per_episode.max() <= 1
+    last_of_episode = np.r_[episode[1:] != episode[:-1], True]
+    assert not (ends & ~last_of_episode).any()  # an end is its episode's last row
+    assert ends[-1]  # the collection's last row is cut: a timeout
+
+
+def test_collected_data_stores_each_observation_once_with_consistent_episodes(random_cartpole_data):
+    """Random-policy CartPole collected and stored as curation does (conftest's
+    ``curated_transitions``): 64 envs × 320 steps, many episodes ending by the rule."""
+    data = random_cartpole_data
+    assert_each_observation_stored_once(data)
+    assert_episodes_consistent(data)
+    # Random play ends episodes by the rule; the cuts are the ends of the 64 envs' windows (where
+    # an episode did not end there by the rule on the window's last step).
+    assert data.terminated.sum() > 100 and 0 < data.timeout.sum() <= 64
+    assert len(data.frames) < 1.1 * len(data)  # not the 2x of obs and next_obs stored apart
+    # The views equal the rows as collected: s' of a linked row is the next row's s.
+    obs, next_obs = data.obs, data.next_obs
+    order = np.argsort(data.obs_index)
+    going_on = ~(data.terminated | data.timeout)[order][:-1]
+    np.testing.assert_array_equal(next_obs[order[:-1]][going_on], obs[order[1:]][going_on])

@@ -5,15 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from powerkit.config import DRParams
 from powerkit.samplers.dr import make_dr
+from powerkit.samplers.params import DRParams
 from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
 
 
 @pytest.fixture(scope="module")
 def wm_env(trained_ensemble, random_cartpole_data, cartpole_env):
     params = WorldModelEnvParams(trained_ensemble.params, jnp.asarray(random_cartpole_data.start_obs))
-    return WorldModelEnv(trained_ensemble.spec, params, cartpole_env.termination_fn, cartpole_env.max_steps,
+    return WorldModelEnv(trained_ensemble.member, params, cartpole_env.termination_fn, cartpole_env.max_steps,
                          cartpole_env.observation_space(), cartpole_env.action_space())
 
 
@@ -57,13 +57,16 @@ def test_time_limit_truncates_from_the_step_counter(wm_env):
 
 def test_batched_env_keeps_a_level_per_episode(wm_env):
     env = EnsembleBatchEnv(wm_env, make_dr(DRParams()), num_envs=8)
-    obs, state = env.reset(jax.random.PRNGKey(0))
+    assert env.obs_shape == (4,) and env.params is wm_env.default_params
+    obs, state = env.reset(jax.random.PRNGKey(0), env.params)
     assert obs.shape == (8, 4)
+    # The state: the batched envs, the sampler's state, the sampler's score's state (DR: none).
+    assert state.env.obs.shape == (8, 4) and state.score == ()
 
     def body(state, key):
         k_act, k_step = jax.random.split(key)
         action = jax.random.randint(k_act, (8,), 0, 2)
-        obs, state, reward, done, level = env.step(k_step, state, action)
+        obs, state, reward, done, level = env.step(k_step, state, action, env.params)
         return state, (level, done)
 
     _, (levels, dones) = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 200)))(state)
@@ -77,9 +80,10 @@ def test_batched_env_keeps_a_level_per_episode(wm_env):
 
 @pytest.mark.parametrize("case", ["mixed", "balanced", "skewed", "single", "overflow"])
 def test_routed_step_matches_gathering_each_envs_weights(trained_ensemble, case):
-    from powerkit.worldmodels.routing import group_capacity, predict_gathered, predict_routed
+    from powerkit.worldmodels.member import predict_gathered
+    from powerkit.worldmodels.routing import group_capacity, predict_routed
 
-    spec, params = trained_ensemble.spec, trained_ensemble.params
+    spec, params = trained_ensemble.member, trained_ensemble.params
     n = 24
     key = jax.random.PRNGKey(0)
     obs = jax.random.normal(key, (n, 4)) * 0.1
@@ -97,6 +101,10 @@ def test_routed_step_matches_gathering_each_envs_weights(trained_ensemble, case)
     gathered = predict_gathered(spec, params, member, obs, action)
     for r, g in zip(routed, gathered):
         np.testing.assert_allclose(r, g, rtol=1e-5, atol=1e-6)
+    # The member offers the same routed path through the protocol (what step_batch calls).
+    via_member = jax.jit(lambda m: spec.predict_routed(params, m, obs, action, capacity))(member)
+    for r, g in zip(via_member, gathered):
+        np.testing.assert_allclose(r, g, rtol=1e-5, atol=1e-6)
 
 
 def test_group_capacity_bounds_overflow():
@@ -112,8 +120,8 @@ def test_group_capacity_bounds_overflow():
 
 
 def test_stratified_dr_step_balances_members_each_step():
-    from powerkit.config import DRStepParams
     from powerkit.samplers.dr import make_dr_step
+    from powerkit.samplers.params import DRStepParams
     from powerkit.worldmodels.env import step_levels
 
     sampler = make_dr_step(DRStepParams(stratified=True))

@@ -2,29 +2,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from powerkit.config import MLPWorldModelParams
 from powerkit.worldmodels import train as wm_train
 from powerkit.envs.spaces import ActionSpec
-from powerkit.worldmodels.mlp import MLPSpec, apply_grouped, apply_member, predict_member
-
-
-def _arrays(spec, data):
-    inputs, targets = wm_train.fit_normalizers(data)
-    return wm_train.to_arrays(spec, data, inputs, targets), targets
+from powerkit.worldmodels.member import predict_member
+from powerkit.worldmodels.mlp import MLPMember, apply_grouped, apply_layers
+from powerkit.worldmodels.params import MLPWorldModelParams
 
 
 def test_vmapped_training_matches_each_member_trained_alone(random_cartpole_data):
-    spec = MLPSpec(4, ActionSpec(discrete=True, size=2), (32, 32))
+    member = MLPMember((4,), ActionSpec(discrete=True, size=2), (32, 32))
     cfg = MLPWorldModelParams(hidden_sizes=[32, 32], epochs=2, batch_size=256)
-    small = wm_train._subset(random_cartpole_data, np.arange(4096))
-    arrays, targets = _arrays(spec, small)
+    small = random_cartpole_data.rows(np.arange(4096))
+    rows = wm_train.DeviceRows.of(small)
+    example = small.batch(np.arange(len(small)))
     init_keys, data_keys = wm_train.member_keys_for(jax.random.PRNGKey(3), 3)
-    together, hist = wm_train.train_members(spec, cfg, arrays, arrays, targets.std, init_keys, data_keys)
+    together, hist = wm_train.train_members(member, cfg, rows, rows, example, init_keys, data_keys)
     for i in range(3):
         alone, hist_i = wm_train.train_members(
-            spec, cfg, arrays, arrays, targets.std, init_keys[i : i + 1], data_keys[i : i + 1]
+            member, cfg, rows, rows, example, init_keys[i : i + 1], data_keys[i : i + 1]
         )
-        for layer_t, layer_a in zip(together, alone):
+        for layer_t, layer_a in zip(together.layers, alone.layers):
             np.testing.assert_allclose(layer_t["w"][i], layer_a["w"][0], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(hist[-1]["val_loss"][i], hist_i[-1]["val_loss"][0], rtol=1e-3)
 
@@ -35,7 +32,7 @@ def test_members_differ_in_params_and_predictions(trained_ensemble, random_cartp
     assert not np.allclose(w[0], w[1]) and not np.allclose(w[1], w[2])
     obs = jnp.asarray(random_cartpole_data.obs[:256])
     act = jnp.asarray(random_cartpole_data.action[:256])
-    preds = [np.asarray(predict_member(trained_ensemble.spec, trained_ensemble.params, m, obs, act)[0])
+    preds = [np.asarray(predict_member(trained_ensemble.member, trained_ensemble.params, m, obs, act)[0])
              for m in range(3)]
     assert np.abs(preds[0] - preds[1]).max() > 1e-6
     assert np.abs(preds[1] - preds[2]).max() > 1e-6
@@ -44,14 +41,14 @@ def test_members_differ_in_params_and_predictions(trained_ensemble, random_cartp
 def test_trained_ensemble_predicts_held_out_transitions(trained_ensemble, cartpole_env):
     """Fresh transitions the models never saw (another key): small error, same terminations."""
     from powerkit.data.curation import collect
-    from tests.conftest import UniformNet
+    from tests.conftest import UniformPolicy
 
-    rows = jax.device_get(collect(cartpole_env, UniformNet(cartpole_env), None, jax.random.PRNGKey(99), 32, 64))
+    rows = jax.device_get(collect(cartpole_env, UniformPolicy(cartpole_env), None, jax.random.PRNGKey(99), 32, 64))
     obs, act = rows["obs"].reshape(-1, 4), rows["action"].reshape(-1)
     true_next, terminated = rows["next_obs"].reshape(-1, 4), rows["terminated"].reshape(-1)
     true_delta = true_next - obs
     for m in range(trained_ensemble.members):
-        pred_next, reward = predict_member(trained_ensemble.spec, trained_ensemble.params, m, obs, act)
+        pred_next, reward = predict_member(trained_ensemble.member, trained_ensemble.params, m, obs, act)
         err = np.asarray(pred_next) - true_next
         # Relative to how much the state moves in one step.
         nmse = (err**2).mean(0) / true_delta.var(0)
@@ -71,9 +68,20 @@ def test_recorded_losses_are_per_member_and_finite(trained_ensemble):
 
 
 def test_grouped_apply_matches_per_member_apply(trained_ensemble):
-    spec, layers = trained_ensemble.spec, trained_ensemble.params.layers
-    x = jax.random.normal(jax.random.PRNGKey(0), (3, 5, spec.in_dim))
-    grouped = apply_grouped(spec, layers, x)
+    member, layers = trained_ensemble.member, trained_ensemble.params.layers
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 5, member.in_dim))
+    grouped = apply_grouped(member, layers, x)
     for m in range(3):
         one = jax.tree.map(lambda p: p[m], layers)
-        np.testing.assert_allclose(grouped[m], apply_member(spec, one, x[m]), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(grouped[m], apply_layers(member, one, x[m]), rtol=1e-5, atol=1e-5)
+
+
+def test_every_leaf_is_stacked_per_member_with_the_normalisers_copied(trained_ensemble):
+    params, member = trained_ensemble.params, trained_ensemble.member
+    assert all(leaf.shape[0] == 3 for leaf in jax.tree.leaves(params))
+    # Fitted once on the training split: the same statistics in every member (routing relies on it).
+    for norm in (params.inputs, params.targets):
+        for leaf in norm:
+            np.testing.assert_array_equal(leaf[0], leaf[1])
+            np.testing.assert_array_equal(leaf[0], leaf[2])
+    assert type(member).from_json(member.to_json()) == member
