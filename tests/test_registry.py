@@ -339,3 +339,18 @@ def test_component_build_passes_the_registry_only_to_factories_that_take_it():
         PLRParams(score="mine")  # the process-wide registry has no such score
     params = PLRParams.model_validate({"score": "mine"}, context={"registry": registry})
     assert registry.get("sampler", "plr").build(params).score is my_score
+
+
+def test_no_import_circle_between_registry_builtins_and_params():
+    """registry → builtins → params → config must not lead back to the registry at import:
+    each module imports in a fresh interpreter with nothing of the others loaded first."""
+    import subprocess
+    import sys
+
+    for module, must_not_load in [("powerkit.config", "powerkit.registry"),
+                                  ("powerkit.samplers.params", "powerkit.registry"),
+                                  ("powerkit.builtins", "powerkit.registry"),
+                                  ("powerkit.registry", "powerkit.builtins")]:
+        code = f"import sys, {module}; print({must_not_load!r} in sys.modules)"
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+        assert out.strip() == "False", f"importing {module} loads {must_not_load}"
