@@ -15,14 +15,23 @@ import statistics
 import time
 from typing import Callable
 
+# XLA reads its flags once, when JAX starts its backend, and importing gymnax starts it:
+# set them before anything else is imported.
+from powerkit.xla import configure_xla
+
+configure_xla()
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
-from powerkit.config import MLPWorldModelParams
+from powerkit.data.transitions import Transitions
 from powerkit.envs.spaces import ActionSpec
-from powerkit.worldmodels.mlp import MLPSpec, init_member
-from powerkit.worldmodels.train import ArrayData, make_epoch, member_keys_for
+from powerkit.worldmodels.member import init_ensemble
+from powerkit.worldmodels.mlp import MLPMember
+from powerkit.worldmodels.params import MLPWorldModelParams
+from powerkit.worldmodels.train import make_epoch, member_keys_for, training_rows
 
 from common import emit_summary, print_table
 
@@ -64,7 +73,7 @@ def layer_matmul_gflops(members: int, rows: int, width: int, repeats: int) -> fl
     return 10 * 2 * members * rows * width * width / t / 1e9
 
 
-def epoch_flops(spec: MLPSpec, rows_used: int, members: int) -> float:
+def epoch_flops(spec: MLPMember, rows_used: int, members: int) -> float:
     """2*in*out per layer and row forward, x3 for forward+backward, x rows used, x members."""
     per_row = sum(2 * i * o for i, o in zip(spec.sizes[:-1], spec.sizes[1:]))
     return 3.0 * per_row * rows_used * members
@@ -89,7 +98,8 @@ def main() -> None:
 
     cfg = MLPWorldModelParams()
     hidden = tuple(args.hidden_sizes or cfg.hidden_sizes)
-    spec = MLPSpec(obs_dim=4, action=ActionSpec(discrete=True, size=2), hidden_sizes=hidden, activation=cfg.activation)
+    spec = MLPMember(obs_shape=(4,), action=ActionSpec(discrete=True, size=2), hidden_sizes=hidden,
+                     activation=cfg.activation)
     batch_size = cfg.batch_size
     width = max(spec.hidden_sizes)  # the layer shape whose matmul rate bounds training's
     n_batches = rows // batch_size
@@ -102,12 +112,23 @@ def main() -> None:
     mm_rate = matmul_gflops(n_mm, repeats=max(repeats, 5))
     print(f"float32 matmul {n_mm}x{n_mm}: {mm_rate:.1f} GFLOP/s")
 
-    kx, ky, kmodel = jax.random.split(jax.random.key(0), 3)
-    data = ArrayData(
-        x=jax.random.normal(kx, (rows, spec.in_dim), jnp.float32),
-        y=jax.random.normal(ky, (rows, spec.out_dim), jnp.float32),
+    # A synthetic dataset laid out as powerkit stores one (one long episode, each observation
+    # stored once, rows naming their two frames by index), fed as train_members feeds it:
+    # through the member's ``encode`` when it has one (the MLP: features and normalised
+    # targets of the whole split, once), else as frames gathered per minibatch.
+    rng = np.random.default_rng(0)
+    frames = rng.normal(size=(rows + 1, spec.obs_dim)).astype(np.float32)
+    index = np.arange(rows, dtype=np.int64)
+    dataset = Transitions(
+        frames=frames, obs_index=index, next_index=index + 1,
+        action=rng.integers(0, spec.action.size, rows).astype(np.int32),
+        reward=rng.normal(size=rows).astype(np.float32), terminated=np.zeros(rows, bool),
+        timeout=np.zeros(rows, bool), episode_id=np.zeros(rows, np.int64), start_index=np.zeros(1, np.int64),
     )
-    target_std = jnp.ones((spec.out_dim,), jnp.float32)
+    example = dataset.batch(index)  # what members fit their fixed normalisers on, as in train_ensemble
+    kmodel = jax.random.key(0)
+    first = init_ensemble(spec, member_keys_for(kmodel, 1)[0], example)
+    data = training_rows(spec, jax.tree.map(lambda x: x[0], first), dataset)
     tx = optax.adam(cfg.lr)
     # One jitted function; it retraces per leading member axis M (M members, or 1 for the loop).
     epoch_fn = jax.jit(make_epoch(spec, tx, batch_size, rows))
@@ -115,21 +136,21 @@ def main() -> None:
     results = []
     for m in member_counts:
         init_keys, data_keys = member_keys_for(kmodel, m)
-        layers = jax.vmap(lambda k: init_member(spec, k))(init_keys)
-        opt_state = jax.vmap(tx.init)(layers)
+        params = init_ensemble(spec, init_keys, example)
+        opt_state = jax.vmap(tx.init)(params)
 
-        vmapped_s, _ = median_time(lambda: epoch_fn(layers, opt_state, data_keys, 0, data, target_std), repeats)
+        vmapped_s, _ = median_time(lambda: epoch_fn(params, opt_state, data_keys, 0, data), repeats)
 
         # The loop: each member alone, as a stack of one, through the M=1 program.
         singles = [
-            (jax.tree.map(lambda p: p[i : i + 1], layers), jax.tree.map(lambda p: p[i : i + 1], opt_state),
+            (jax.tree.map(lambda p: p[i : i + 1], params), jax.tree.map(lambda p: p[i : i + 1], opt_state),
              data_keys[i : i + 1])
             for i in range(m)
         ]
         jax.block_until_ready(singles)
 
         def loop():
-            return [epoch_fn(l, o, k, 0, data, target_std) for l, o, k in singles]
+            return [epoch_fn(p, o, k, 0, data) for p, o, k in singles]
 
         loop_s, _ = median_time(loop, repeats)
 

@@ -4,7 +4,7 @@ Two settings, measured in one process with the real training code
 (``powerkit.agents.ppo.train.make_ppo`` / ``make_chunk``):
 
   (a) PureJaxRL ``ppo_rnn``: 4 envs x 128 steps, 4 epochs x 4 minibatches, GRU 128, lr 2.5e-4, relu
-  (b) our defaults, ``powerkit.config.RecurrentPPOParams()``
+  (b) our defaults, ``powerkit.agents.ppo.params.RecurrentPPOParams()``
 
 Both train for the same total env steps in chunks of the same env-step count, so their
 learning curves line up at matched env steps. Throughput is the median time of the training
@@ -24,13 +24,21 @@ import math
 import statistics
 import time
 
+# XLA reads its flags once, when JAX starts its backend, and importing gymnax starts it:
+# set them before anything else is imported.
+from powerkit.xla import configure_xla
+
+configure_xla()
+
 import jax
 import numpy as np
 
 from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
-from powerkit.agents.ppo.train import make_chunk, make_network, make_ppo, summarise_chunk
-from powerkit.config import GymnaxEnvParams, PPOParams, RecurrentPPOParams
+from powerkit.agents.ppo.networks import build_network
+from powerkit.agents.ppo.params import PPOParams, RecurrentPPOParams
+from powerkit.agents.ppo.train import make_chunk, make_ppo, summarise_chunk
 from powerkit.envs.gymnax_env import make_env
+from powerkit.envs.params import GymnaxEnvParams
 
 from common import emit_summary, print_table
 
@@ -39,7 +47,7 @@ PUREJAXRL_REFERENCE_SPS = 3100.0  # PureJaxRL's own ppo_rnn script, measured on 
 # purejaxrl/ppo_rnn.py's __main__ config; its ActorCriticRNN uses relu (ours defaults to tanh).
 # The remaining PPOParams defaults (gamma, GAE lambda, clip, coefs, grad norm, anneal) equal its config.
 PUREJAXRL_PPO_RNN = dict(num_envs=4, num_steps=128, update_epochs=4, num_minibatches=4, hidden_size=128, lr=2.5e-4,
-                         activation="relu")
+                         activation="relu", network="gru")
 
 
 def finite_or_none(x):
@@ -58,9 +66,11 @@ def with_fields(cfg: PPOParams, **fields) -> PPOParams:
 
 
 def build_chunk(cfg: PPOParams, real_env, updates_per_chunk: int):
+    """Jitted ``init(key)`` and ``chunk(state)`` on the real env (whose ``env_params`` is None)."""
     env = GymnaxBatchEnv(real_env, cfg.num_envs)
-    init, update = make_ppo(cfg, env, make_network(cfg, real_env, recurrent=True))
-    return jax.jit(init), jax.jit(make_chunk(update, updates_per_chunk))
+    init, update = make_ppo(cfg, env, build_network(cfg, real_env))  # cfg.network: gru in both settings
+    init, chunk = jax.jit(init), jax.jit(make_chunk(update, updates_per_chunk))
+    return (lambda key: init(key, env.params)), (lambda state: chunk(state, env.params))
 
 
 def train_timed(cfg: PPOParams, real_env, updates_per_chunk: int, num_chunks: int, seed: int):
@@ -130,7 +140,7 @@ def main() -> None:
     for k, (name, c) in settings.items():
         print(f"  ({k}) {name}: num_envs={c.num_envs} num_steps={c.num_steps} update_epochs={c.update_epochs} "
               f"num_minibatches={c.num_minibatches} hidden_size={c.hidden_size} lr={c.lr} "
-              f"anneal_lr={c.anneal_lr} activation={c.activation}; {chunk_steps // spu[k]} updates per chunk")
+              f"anneal_lr={c.anneal_lr} activation={c.activation} network={c.network}; {chunk_steps // spu[k]} updates per chunk")
 
     out = {}
     for k, (name, cfg) in settings.items():

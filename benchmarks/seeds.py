@@ -1,8 +1,9 @@
 """Vmapped seeds vs one seed at a time: env-steps/s of recurrent PPO in the CartPole
 world-model ensemble, measured in one process.
 
-  (a) ``S`` agents vmapped in one program (``evaluate.seeds: S``: what the pipeline does)
+  (a) ``S`` agents vmapped in one program (``evaluate.seeds: S``, ``seed_parallelism: vmap``)
   (b) the same ``S`` agents trained one after another with the single-seed program
+      (``seed_parallelism: loop``, what ``auto`` picks on a CPU)
 
 Both use the pipeline's own code (``make_ppo``/``make_chunk`` on an ``EnsembleBatchEnv``
 with the dr sampler) and the default agent settings; the ensemble is a freshly initialised
@@ -19,38 +20,43 @@ import argparse
 import statistics
 import time
 
+# XLA reads its flags once, when JAX starts its backend, and importing gymnax starts it:
+# set them before anything else is imported.
+from powerkit.xla import configure_xla
+
+configure_xla()
+
 import jax
-import jax.numpy as jnp
 
-import powerkit  # noqa: F401  (XLA flags before JAX starts)
-from powerkit.agents.ppo.train import make_chunk, make_network, make_ppo
-from powerkit.config import DRParams, GymnaxEnvParams, RecurrentPPOParams
+from powerkit.agents.ppo.networks import build_network
+from powerkit.agents.ppo.params import RecurrentPPOParams
+from powerkit.agents.ppo.train import make_chunk, make_ppo
 from powerkit.envs.gymnax_env import make_env
+from powerkit.envs.params import GymnaxEnvParams
 from powerkit.samplers.dr import make_dr
+from powerkit.samplers.params import DRParams
 from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
-from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, Normalizer, init_layers
+from powerkit.worldmodels.mlp import MLPMember
 
-from common import emit_summary, print_table
+from common import emit_summary, print_table, synthetic_ensemble
 
 
 def ensemble_env(real_env, members: int, num_envs: int) -> EnsembleBatchEnv:
-    spec = MLPSpec(real_env.obs_dim, real_env.action_spec, (256, 256, 256))
-    params = EnsembleParams(init_layers(spec, jax.random.split(jax.random.PRNGKey(0), members)),
-                            Normalizer(jnp.zeros(spec.obs_dim), jnp.ones(spec.obs_dim)),
-                            Normalizer(jnp.zeros(spec.out_dim), jnp.ones(spec.out_dim)))
-    start = jax.random.uniform(jax.random.PRNGKey(1), (256, spec.obs_dim), minval=-0.05, maxval=0.05)
-    wm = WorldModelEnv(spec, WorldModelEnvParams(params, start), real_env.termination_fn, real_env.max_steps,
+    member = MLPMember(tuple(real_env.obs_shape), real_env.action_spec, (256, 256, 256))
+    params = synthetic_ensemble(member, members, jax.random.PRNGKey(0))
+    start = jax.random.uniform(jax.random.PRNGKey(1), (256, *member.obs_shape), minval=-0.05, maxval=0.05)
+    wm = WorldModelEnv(member, WorldModelEnvParams(params, start), real_env.termination_fn, real_env.max_steps,
                        real_env.observation_space(), real_env.action_space())
     return EnsembleBatchEnv(wm, make_dr(DRParams()), num_envs)
 
 
-def timed_chunks(chunk, state, repeats: int) -> float:
-    state, _ = chunk(state)  # compile + warm-up
+def timed_chunks(chunk, state, env_params, repeats: int) -> float:
+    state, _ = chunk(state, env_params)  # compile + warm-up
     jax.block_until_ready(state)
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        state, metrics = chunk(state)
+        state, metrics = chunk(state, env_params)
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - t)
     return statistics.median(times)
@@ -70,14 +76,16 @@ def main() -> None:
     cfg = RecurrentPPOParams()
     real_env = make_env(GymnaxEnvParams(env_id="CartPole-v1"))
     env = ensemble_env(real_env, 10, cfg.num_envs)
-    init, update = make_ppo(cfg, env, make_network(cfg, env, recurrent=True))
+    init, update = make_ppo(cfg, env, build_network(cfg, env))  # cfg.network: gru
     chunk = make_chunk(update, args.updates)
     keys = jax.random.split(jax.random.PRNGKey(0), args.seeds)
     steps = args.updates * cfg.num_envs * cfg.num_steps
+    env_params = env.params  # the ensemble's weights: shared by every seed, not vmapped over
 
-    vmapped = timed_chunks(jax.jit(jax.vmap(chunk)), jax.jit(jax.vmap(init))(keys), args.repeats)
+    vmapped_init, vmapped_chunk = jax.jit(jax.vmap(init, (0, None))), jax.jit(jax.vmap(chunk, (0, None)))
+    vmapped = timed_chunks(vmapped_chunk, vmapped_init(keys, env_params), env_params, args.repeats)
     single_chunk, single_init = jax.jit(chunk), jax.jit(init)
-    one = timed_chunks(single_chunk, single_init(keys[0]), args.repeats)
+    one = timed_chunks(single_chunk, single_init(keys[0], env_params), env_params, args.repeats)
     looped = one * args.seeds  # the same program for every seed: one compile, S runs
 
     sps_v, sps_l = args.seeds * steps / vmapped, args.seeds * steps / looped

@@ -16,41 +16,46 @@ import argparse
 import statistics
 import time
 
+# XLA reads its flags once, when JAX starts its backend, and importing gymnax starts it:
+# set them before anything else is imported.
+from powerkit.xla import configure_xla
+
+configure_xla()
+
 import jax
 import jax.numpy as jnp
 
-from common import emit_summary
-from powerkit.agents.ppo.train import make_network
-from powerkit.config import DRParams, DRStepParams, MLPWorldModelParams, RecurrentPPOParams, WMSamplerParams
+from common import emit_summary, synthetic_ensemble
+from powerkit.agents.ppo.networks import build_network
+from powerkit.agents.ppo.params import RecurrentPPOParams
 from powerkit.envs.spaces import ActionSpec
 from powerkit.envs.termination import cartpole_terminated
 from powerkit.samplers.dr import make_dr, make_dr_step
+from powerkit.samplers.params import DRParams, DRStepParams, WMSamplerParams
 from powerkit.samplers.wm import make_wm
 from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
-from powerkit.worldmodels.mlp import EnsembleParams, MLPSpec, Normalizer, init_layers
+from powerkit.worldmodels.mlp import MLPMember
+from powerkit.worldmodels.params import MLPWorldModelParams
 
 
 def synthetic_env(members: int) -> WorldModelEnv:
-    spec = MLPSpec(4, ActionSpec(discrete=True, size=2), tuple(MLPWorldModelParams().hidden_sizes),
-                   MLPWorldModelParams().activation)
+    cfg = MLPWorldModelParams()
+    member = MLPMember((4,), ActionSpec(discrete=True, size=2), tuple(cfg.hidden_sizes), cfg.activation)
     # Small predicted changes keep episodes long, as a trained CartPole model's do.
-    params = EnsembleParams(
-        init_layers(spec, jax.random.split(jax.random.PRNGKey(0), members)),
-        Normalizer(jnp.zeros(4), jnp.ones(4)), Normalizer(jnp.zeros(5), jnp.full(5, 0.002)),
-    )
+    params = synthetic_ensemble(member, members, jax.random.PRNGKey(0), target_std=0.002)
     start = jax.random.uniform(jax.random.PRNGKey(1), (256, 4), minval=-0.05, maxval=0.05)
-    return WorldModelEnv(spec, WorldModelEnvParams(params, start), cartpole_terminated, 500, None, None)
+    return WorldModelEnv(member, WorldModelEnvParams(params, start), cartpole_terminated, 500, None, None)
 
 
 def make_rollout(env: EnsembleBatchEnv, steps: int, with_policy: bool):
-    cfg = RecurrentPPOParams()
-    network = make_network(cfg, env, recurrent=True)
+    cfg = RecurrentPPOParams()  # network: gru
+    network = build_network(cfg, env)
     n = env.num_envs
     net_params = network.init(jax.random.PRNGKey(2), network.initial_hidden(n),
-                              (jnp.zeros((1, n, env.obs_dim)), jnp.zeros((1, n), bool)))
+                              (jnp.zeros((1, n, *env.obs_shape)), jnp.zeros((1, n), bool)))
 
-    def rollout(key):
-        obs, state = env.reset(key)
+    def rollout(key, env_params):
+        obs, state = env.reset(key, env_params)
 
         def step(carry, key):
             obs, state, hidden, done = carry
@@ -60,14 +65,16 @@ def make_rollout(env: EnsembleBatchEnv, steps: int, with_policy: bool):
                 action = pi.sample(seed=k_act)[0]
             else:
                 action = env.action_spec.random(k_act, n)
-            obs, state, reward, done, level = env.step(k_env, state, action)
+            obs, state, reward, done, level = env.step(k_env, state, action, env_params)
             return (obs, state, hidden, done), reward.sum()
 
         carry = (obs, state, network.initial_hidden(n), jnp.zeros(n, bool))
         _, rewards = jax.lax.scan(step, carry, jax.random.split(key, steps))
         return rewards.sum()
 
-    return jax.jit(rollout)
+    # The ensemble's weights are an argument of the program, as in training (not constants).
+    jitted = jax.jit(rollout)
+    return lambda key: jitted(key, env.params)
 
 
 def interleaved_medians(fns: list, repeats: int) -> list[float]:
@@ -108,7 +115,7 @@ def main() -> None:
     steps, repeats = (64, 2) if args.quick else (500, 7)
     wm_env = synthetic_env(args.members)
     results = []
-    print(f"jax {jax.__version__} on {jax.default_backend()}; M={args.members}; model {wm_env.spec.sizes}; "
+    print(f"jax {jax.__version__} on {jax.default_backend()}; M={args.members}; model {wm_env.member.sizes}; "
           f"{steps} steps per rollout, median of {repeats} interleaved repeats")
     for n in envs:
         for with_policy in (True, False):
@@ -122,7 +129,7 @@ def main() -> None:
                 results.append(row)
                 print(f"  N={n:4d} {'rollout (GRU policy)' if with_policy else 'env only (random actions)':27s} "
                       f"{name:32s} {sps:10.0f} env-steps/s  x{sps / base:.2f}", flush=True)
-    summary = {"benchmark": "world_model_step", "members": args.members, "model": list(wm_env.spec.sizes),
+    summary = {"benchmark": "world_model_step", "members": args.members, "model": list(wm_env.member.sizes),
                "steps": steps, "results": results}
     emit_summary(summary, args.json)
 
