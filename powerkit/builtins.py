@@ -8,7 +8,7 @@ imports JAX; a component's module is imported only when a run builds it.
 from __future__ import annotations
 
 from powerkit.agents.bc.params import BCParams
-from powerkit.agents.ppo.params import RecurrentPPOParams
+from powerkit.agents.ppo.params import OnlinePPOParams, RecurrentPPOParams
 from powerkit.config import NoParams
 from powerkit.data.params import CuratedDatasetParams, FileDatasetParams
 from powerkit.envs.params import GymnaxEnvParams
@@ -71,7 +71,7 @@ def powerkit_register(registry) -> None:
         description="PPO with a GRU actor-critic, trained inside the world-model ensemble.",
     )
     registry.add(
-        "agent", "ppo_online", params=RecurrentPPOParams,
+        "agent", "ppo_online", params=OnlinePPOParams,
         factory="powerkit.agents.ppo.agent:make_ppo_agent",
         requires={"real_env"},
         description="The same GRU PPO trained online in the real env (the paper's online baseline; no dataset).",

@@ -214,8 +214,11 @@ class AgentStage(Stage):
 
     def _batch_env(self, ctx, art, sampler, num_envs: int):
         if "world_models" in self.resolved.requires:
+            from powerkit.samplers.dr import make_dr
             from powerkit.worldmodels.env import EnsembleBatchEnv
 
+            # An agent that steps in the ensemble without asking for a sampler gets DR.
+            sampler = sampler if sampler is not None else make_dr(None)
             env = model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=False)
             return EnsembleBatchEnv(env, sampler, num_envs, routing=self.m.world_model.ensemble.routing)
         if "real_env" in self.resolved.requires:
@@ -284,22 +287,21 @@ class EvaluateStage(Stage):
     name, resumable = "evaluate", False
 
     def run(self, ctx, art):
-        def evaluate(params, ctx, trained):
+        def evaluate(trained):
             return self.call("evaluate", ctx, trained)
 
-        params = None
         agent: Agent = art["agent"]
         trained = agent.trained
         if agent.holdout is None:
-            evaluation = evaluate(params, ctx, trained)
+            evaluation = evaluate(trained)
             evaluation["checkpoint"] = f"last (step {trained.env_steps})"
         else:
             step = agent.holdout["selected_step"]
             selected = dataclasses.replace(trained, params=load_checkpoint(
                 ctx.run_dir / "checkpoints" / f"agent-{step}.msgpack", trained.params))
-            evaluation = evaluate(params, ctx, selected)
+            evaluation = evaluate(selected)
             evaluation["checkpoint"] = f"selected (step {step})"
-            evaluation["last_checkpoint_return_mean"] = evaluate(params, ctx, trained)["return_mean"]
+            evaluation["last_checkpoint_return_mean"] = evaluate(trained)["return_mean"]
             evaluation["last_checkpoint_step"] = trained.env_steps
         ctx.logger.log("evaluate", trained.env_steps, {
             "return_mean": evaluation["return_mean"], "random_return_mean": evaluation["random_return_mean"]})

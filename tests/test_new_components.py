@@ -14,15 +14,22 @@ from powerkit.pipeline import run_pipeline
 TINY = Path(__file__).parents[1] / "experiments" / "tiny" / "cartpole.yaml"
 
 
+@pytest.fixture(scope="module")
+def own_cache(tmp_path_factory):
+    """This module's stage cache: the session's is left to test_pipeline, which checks that
+    its first run computes every stage."""
+    return tmp_path_factory.mktemp("components-cache")
+
+
 def results(run_dir: Path) -> dict:
     return json.loads((run_dir / "results.json").read_text())
 
 
-def test_behaviour_cloning_reaches_most_of_the_behaviour_return(tmp_path, stage_cache):
+def test_behaviour_cloning_reaches_most_of_the_behaviour_return(tmp_path, own_cache):
     resolved = load_manifest(TINY, overrides=["world_model=null", "sampler=null", "agent.plugin=bc",
                                               "agent.params=null", "evaluate.curve_episodes=0"])
     assert resolved.requires == {"dataset"} and not resolved.warnings
-    run = run_pipeline(resolved, out=tmp_path / "bc", show_progress=False, cache=stage_cache)
+    run = run_pipeline(resolved, out=tmp_path / "bc", show_progress=False, cache=own_cache)
     r = results(run)
     assert "world_models" not in r and r["agent"]["sampler"] is None
     assert set(r["timings_s"]) == {"dataset", "agent", "evaluate"}
@@ -30,7 +37,7 @@ def test_behaviour_cloning_reaches_most_of_the_behaviour_return(tmp_path, stage_
     assert r["eval"]["return_mean"] >= 0.8 * behaviour, (r["eval"]["return_mean"], behaviour)
     assert r["eval"]["return_mean"] >= 3 * r["eval"]["random_return_mean"]
     # Resuming a finished BC run loads the agent instead of training it again.
-    again = run_pipeline(resolved, out=run, show_progress=False, cache=stage_cache)
+    again = run_pipeline(resolved, out=run, show_progress=False, cache=own_cache)
     assert results(again)["eval"]["return_mean"] == r["eval"]["return_mean"]
 
 
@@ -40,12 +47,12 @@ def test_bc_with_a_world_model_section_warns_that_it_is_unused():
     assert any(w.startswith("sampler:") for w in resolved.warnings)
 
 
-def test_linear_world_model_plugin_beats_zero_change_and_trains_an_agent(tmp_path, stage_cache):
+def test_linear_world_model_plugin_beats_zero_change_and_trains_an_agent(tmp_path, own_cache):
     pytest.importorskip("powerkit_linear_wm", reason="pip install ./plugins/powerkit-linear-wm")
     resolved = load_manifest(TINY, overrides=["world_model.plugin=linear", "world_model.params=null",
                                               "agent.params.total_timesteps=50000", "evaluate.curve_episodes=0"])
     assert resolved.components["world_model"].distribution == "powerkit-linear-wm"
-    run = run_pipeline(resolved, out=tmp_path / "linear", show_progress=False, cache=stage_cache)
+    run = run_pipeline(resolved, out=tmp_path / "linear", show_progress=False, cache=own_cache)
     r = results(run)
     data = Transitions.load(run / "dataset.npz")
     target = np.concatenate([data.next_obs - data.obs, (data.reward - data.reward.mean())[:, None]], 1)
@@ -106,3 +113,30 @@ def test_a_world_model_agent_without_a_dataset_section_is_a_manifest_error():
 
     with pytest.raises(ManifestError, match=r"dataset: agent 'ppo_rnn' learns from a dataset"):
         load_manifest(TINY, overrides=["dataset=null"])
+
+
+def test_bc_seeds_looped_and_vmapped_train_the_same_agents(random_cartpole_data, cartpole_env):
+    """evaluate.seed_parallelism is honoured by bc too: either way, the same independent agents."""
+    import dataclasses
+
+    import jax
+
+    from powerkit.agents.base import AgentInputs
+    from powerkit.agents.bc.agent import make_bc_agent
+    from powerkit.agents.bc.params import BCParams
+    from powerkit.stages import StageContext
+
+    @dataclasses.dataclass
+    class QuietContext(StageContext):  # no run directory to log into
+        def progress_callback(self, stage, total):
+            return lambda i, metrics, step=None: None
+
+    agent = make_bc_agent(BCParams(epochs=2, log_chunks=1, hidden_size=16))
+    inputs = AgentInputs(env=cartpole_env, dataset=random_cartpole_data.rows(np.arange(2048)))
+    ctx = QuietContext(env=cartpole_env, key=jax.random.PRNGKey(4), run_dir=Path("."), logger=None, seeds=2)
+    vmapped = agent.train(dataclasses.replace(ctx, vmap_seeds=True), inputs)
+    looped = agent.train(dataclasses.replace(ctx, vmap_seeds=False), inputs)
+    for a, b in zip(jax.tree.leaves(vmapped.params), jax.tree.leaves(looped.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    seed0, seed1 = (jax.tree.leaves(vmapped.seed_params(i))[0] for i in (0, 1))
+    assert not np.allclose(seed0, seed1)  # independent inits

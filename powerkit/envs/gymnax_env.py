@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from importlib.metadata import version
 from typing import Any
 
-import gymnax
 import jax
 
 from powerkit.envs.base import TerminationFn
@@ -49,6 +48,10 @@ class GymnaxEnv:
 def make_env(params: GymnaxEnvParams, registry=None) -> GymnaxEnv:
     """Build the real env named by ``params.env_id``; its termination rule comes from the
     ``termination`` component of the same name in ``registry``."""
+    # Imported here: importing gymnax starts JAX's backend, and XLA flags must be set first
+    # (powerkit.xla.configure_xla, which run_pipeline calls before building the env).
+    import gymnax
+
     try:
         env, env_params = gymnax.make(params.env_id)
     except (ValueError, KeyError) as exc:

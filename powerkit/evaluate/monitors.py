@@ -32,7 +32,9 @@ class RealEnvCurve:
 
         if self._evaluate is None:
             self._evaluate = make_real_env_evaluator(self.env, policy, self.episodes, False, self.seeds)
-        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, summary["env_steps"]))[0])
+        # Each chunk its own episodes: keyed by env steps, or by updates for an offline agent.
+        step = summary.get("updates", summary["env_steps"])
+        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, step))[0])
         summary["real_return_mean"] = float(returns.mean())
         if self.seeds > 1:
             summary["real_return_mean_per_seed"] = returns.mean(1).tolist()
@@ -76,7 +78,8 @@ class HoldoutMonitor:
 
 def learning_curve(history: list[dict]) -> dict[str, list]:
     """Per-chunk env steps, in-model return (training episodes) and real-env return."""
-    keys = {"env_steps": "env_steps", "in_model_return": "episode_return_mean", "real_return": "real_return_mean",
+    keys = {"env_steps": "env_steps", "updates": "updates", "in_model_return": "episode_return_mean",
+            "real_return": "real_return_mean",
             "holdout_return": "holdout_return_mean", "in_model_return_per_seed": "episode_return_mean_per_seed",
             "real_return_per_seed": "real_return_mean_per_seed"}
     return {out: [h.get(k) for h in history] for out, k in keys.items() if any(k in h for h in history)}

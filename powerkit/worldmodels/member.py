@@ -6,8 +6,12 @@ A member is one architecture; its functions are pure and run inside ``jit``:
                                            split as a ``Batch`` of numpy arrays (a member may
                                            fit fixed statistics on it, e.g. normalisers)
 - ``apply(params, obs, action) -> (next_obs, reward, extras)``
-- ``loss(params, batch) -> (objective, reported)``  on a minibatch ``Batch``; ``reported``
-                                           is the loss in the units results.json shows
+- ``loss(params, batch) -> (objective, reported)``  on a minibatch: a ``Batch`` of raw rows
+                                           gathered by index, or rows of ``encode`` if the
+                                           member has it; ``reported`` is the loss in the
+                                           units results.json shows
+- optional ``encode(params, batch) -> rows``: work done once per split before training
+                                           (the MLP: features and normalised targets)
 - ``to_json() -> dict`` and ``from_json(d)``: the member's shape, saved beside its weights
 
 and its attributes ``obs_shape`` and ``action`` (an ``ActionSpec``). An ensemble is M

@@ -76,12 +76,28 @@ class BCAgent:
 
         seeds = ctx.seeds
         keys = jax.random.split(ctx.key, seeds) if seeds > 1 else ctx.key
-        init_fn, chunk_fn = (jax.jit(jax.vmap(init)), jax.jit(jax.vmap(chunk))) if seeds > 1 else (jax.jit(init), jax.jit(chunk))
+        if seeds > 1 and ctx.vmap_seeds:
+            init_fn, chunk_fn = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(chunk))
+        elif seeds > 1:  # one seed after another through the single-seed program
+            one_init, one_chunk = jax.jit(init), jax.jit(chunk)
+
+            def stack(trees):
+                return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+            def init_fn(keys):
+                return stack([one_init(k) for k in keys])
+
+            def chunk_fn(state):
+                outs = [one_chunk(jax.tree.map(lambda x: x[s], state)) for s in range(seeds)]
+                return stack([o[0] for o in outs]), stack([o[1] for o in outs])
+        else:
+            init_fn, chunk_fn = jax.jit(init), jax.jit(chunk)
         state = init_fn(keys)
         progress = ctx.progress_callback("agent", chunks)
         history = []
         for i in range(chunks):
             state, losses = chunk_fn(state)
+            # No env steps: the dataset is all it learns from; curves count gradient updates.
             summary = {"epochs": (i + 1) * per_chunk, "updates": (i + 1) * per_chunk * n_batches,
                        "loss/bc": float(np.mean(losses[..., -1])), "env_steps": 0}
             if not np.isfinite(summary["loss/bc"]):

@@ -81,3 +81,9 @@ class CurationPPOParams(PPOParams):
     lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
     hidden_size: int = Field(64, ge=1, description="Width of the dense layers.")
     log_chunks: int = Field(20, ge=1, description="Not accepted here: checkpoints sets the chunks.")
+
+
+class OnlinePPOParams(RecurrentPPOParams):
+    """The GRU PPO trained online in the real env: the paper's online baseline."""
+
+    total_timesteps: int = Field(1_000_000, ge=1, description="Env steps in the real env over the whole run.")
