@@ -36,6 +36,12 @@ def test_behaviour_cloning_reaches_most_of_the_behaviour_return(tmp_path, own_ca
     behaviour = float(np.mean(r["dataset"]["behavior_returns"]))
     assert r["eval"]["return_mean"] >= 0.8 * behaviour, (r["eval"]["return_mean"], behaviour)
     assert r["eval"]["return_mean"] >= 3 * r["eval"]["random_return_mean"]
+    # A report reads the sections a run has: no world models, the agent as its row's label.
+    from powerkit.report import build_report
+
+    report = build_report([run])
+    assert not report["skipped"] and report["world_models"] == []
+    assert [row["sampler"] for row in report["returns"]] == ["bc"]
     # Resuming a finished BC run loads the agent instead of training it again.
     again = run_pipeline(resolved, out=run, show_progress=False, cache=own_cache)
     assert results(again)["eval"]["return_mean"] == r["eval"]["return_mean"]
