@@ -267,6 +267,9 @@ class AgentStage(Stage):
         trained = agent.trained
         last = trained.history[-1] if trained.history else {}
         sampler = self.m.sampler.plugin if self.m.sampler is not None and "sampler" in self.resolved.requires else None
+        # Episodes started in each level over the whole run: the chunks' counts added up (a
+        # seed mean with several seeds); None where the agent stepped no level-sampled env.
+        started = [h["sampler/episodes_started"] for h in trained.history if "sampler/episodes_started" in h]
         return {
             **({"holdout": agent.holdout} if agent.holdout is not None else {}),
             "agent": {
@@ -276,6 +279,8 @@ class AgentStage(Stage):
                 "sampler": sampler,
                 "seeds": trained.seeds,
                 "level_visit_fraction": last.get("sampler/visit_fraction"),
+                "episodes_started_per_level": np.sum(np.asarray(started, np.float64), 0).tolist() if started else None,
+                "sampler_weights_last": last.get("sampler/weights_last"),
                 "curve": learning_curve(trained.history),
             },
         }

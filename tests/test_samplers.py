@@ -1,4 +1,8 @@
-"""Every registered sampler satisfies the pure-JAX contract; DR is uniform per episode."""
+"""Every registered sampler satisfies the pure-JAX contract (and the env threads its state
+through the draws of a step); DR is uniform per episode."""
+
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +10,7 @@ import numpy as np
 import pytest
 
 from powerkit.registry import load_registry
-from powerkit.samplers.base import LevelScores, Sampler
+from powerkit.samplers.base import LevelScores, Sampler, ignore_scores, keep_level
 
 REGISTRY = load_registry()
 SAMPLERS = REGISTRY.names("sampler")
@@ -40,6 +44,91 @@ def test_sampler_contract_is_pure_jittable_and_vmappable(name):
     # Works under vmap over seeds.
     levels, _, _ = jax.vmap(episode)(jax.random.split(jax.random.PRNGKey(1), 8))
     assert levels.shape == (8,)
+
+
+# --- several envs starting an episode in the same step: the state is threaded env to env ---
+
+
+class CountState(NamedTuple):
+    count: jax.Array  # () int32: draws so far
+    probs: jax.Array  # [M]
+
+
+def counting_sampler() -> Sampler:
+    """``sample`` returns its counter (mod M) as the level and increments it."""
+
+    def init(key, num_levels):
+        return CountState(jnp.zeros((), jnp.int32), jnp.full(num_levels, 1.0 / num_levels))
+
+    def sample(state, key):
+        return state.count % state.probs.shape[0], state._replace(count=state.count + 1)
+
+    return Sampler(init=init, sample=sample, step_level=keep_level, update=ignore_scores,
+                   weights=lambda state: state.probs)
+
+
+@dataclass(frozen=True)
+class ShiftMember:
+    """A toy world model: the observation moves by the action (so a 1 ends the episode)."""
+
+    obs_shape: tuple = (1,)
+    action: object = None
+
+    def apply(self, params, obs, action):
+        return obs + action, jnp.zeros(()), {}
+
+
+def toy_batch_env(sampler: Sampler, num_envs: int, num_levels: int):
+    """An EnsembleBatchEnv of ``num_levels`` toy members: an env whose action is 1 ends its
+    episode (termination: obs >= 1), one whose action is 0 goes on."""
+    from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
+
+    params = WorldModelEnvParams({"w": jnp.zeros((num_levels, 1))}, jnp.zeros((1, 1)))
+    env = WorldModelEnv(ShiftMember(), params, lambda obs: obs[..., 0] >= 1, 1000, None, None)
+    return EnsembleBatchEnv(env, sampler, num_envs, routing="gather")
+
+
+def test_sample_threads_the_state_from_env_to_env_at_reset_and_within_a_step():
+    n, m = 6, 4
+    env = toy_batch_env(counting_sampler(), n, m)
+    _, state = jax.jit(env.reset)(jax.random.PRNGKey(0), env.params)
+    # At reset `sample` is called for every env, env 0 first, each call with the state the
+    # previous one returned: levels 0..N-1 mod M, and the counter has seen all N draws.
+    np.testing.assert_array_equal(state.env.member, np.arange(n) % m)
+    assert int(state.sampler.count) == n
+    # A step in which envs 0, 2 and 3 end their episodes: they draw 6, 7, 8 (mod 4) in env
+    # order; the others keep their levels and do not touch the state.
+    ends = jnp.array([1.0, 0, 1, 1, 0, 0])
+    _, state, _, done, level = jax.jit(env.step)(jax.random.PRNGKey(1), state, ends, env.params)
+    np.testing.assert_array_equal(done, ends > 0)
+    np.testing.assert_array_equal(level, np.arange(n) % m)  # the levels the step ran in
+    np.testing.assert_array_equal(state.env.member, [6 % m, 1, 7 % m, 8 % m, 0, 1])
+    assert int(state.sampler.count) == n + 3
+    # The next step's draws continue from there.
+    _, state, *_ = jax.jit(env.step)(jax.random.PRNGKey(2), state, jnp.array([0.0, 1, 0, 0, 0, 1]), env.params)
+    np.testing.assert_array_equal(state.env.member, [2, 9 % m, 3, 0, 0, 10 % m])
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_env_draws_of_a_step_equal_calling_sample_env_after_env(name):
+    """Contract: the env's draws are `sample` called env after env, the state threaded, each
+    env with its own key; envs not starting an episode keep their level and leave the state."""
+    sampler = build(name)
+    n, m = 5, 3
+    env = toy_batch_env(sampler, n, m)
+    state = sampler.init(jax.random.PRNGKey(0), m)
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    needs = jnp.array([True, False, True, True, False])
+    current = jnp.array([2, 1, 0, 2, 1], jnp.int32)
+    levels, new_state = jax.jit(env._sample_for)(state, keys, needs, current)
+    expected, s = [], state
+    for key, need, level in zip(keys, needs, current):
+        if need:
+            level, s = jax.jit(sampler.sample)(s, key)
+        expected.append(int(level))
+    np.testing.assert_array_equal(levels, expected)
+    for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(s)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_dr_is_uniform_over_members():

@@ -330,7 +330,7 @@ def test_max_mc_uses_best_episode_return_across_rollouts():
 
     env = maxmc_env(2)
     on_rollout = jax.jit(env.on_rollout)
-    state = EnsembleEnvState(None, env.sampler.init(jax.random.PRNGKey(0), 2), env.score.init(2))
+    state = EnsembleEnvState(None, env.sampler.init(jax.random.PRNGKey(0), 2), env.score.init(2), jnp.zeros(2, jnp.int32))
 
     def summary(value, done, episode_return, level):
         value = np.asarray(value, np.float32)[:, None]

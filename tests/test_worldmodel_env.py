@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from powerkit.agents.ppo.batch_env import RolloutSummary
 from powerkit.samplers.dr import make_dr
 from powerkit.samplers.params import DRParams
 from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
@@ -135,3 +136,94 @@ def test_stratified_dr_step_balances_members_each_step():
         # (4000 draws: standard error ~0.007; a fixed remainder gave env 0 [.35 .32 .34 0 0] at N=3).
         per_env = np.stack([np.bincount(levels[:, e], minlength=m) / len(levels) for e in range(n)])
         np.testing.assert_allclose(per_env, 1 / m, atol=0.035)
+
+
+# --- episodes started per member: counted where `sample` draws, summed per chunk, in results ---
+
+
+def test_episodes_started_per_member_are_counted_where_levels_are_drawn():
+    from tests.test_samplers import counting_sampler, toy_batch_env
+
+    n, m = 6, 4
+    env = toy_batch_env(counting_sampler(), n, m)
+    _, state = jax.jit(env.reset)(jax.random.PRNGKey(0), env.params)
+    np.testing.assert_array_equal(state.episodes_started, [2, 2, 1, 1])  # reset: levels 0 1 2 3 0 1
+    step = jax.jit(env.step)
+    # Envs 0, 2, 3 end their episodes and draw levels 2, 3, 0; then envs 1, 5 draw 1, 2.
+    _, state, *_ = step(jax.random.PRNGKey(1), state, jnp.array([1.0, 0, 1, 1, 0, 0]), env.params)
+    np.testing.assert_array_equal(state.episodes_started, [2 + 1, 2, 1 + 1, 1 + 1])
+    _, state, _, done, level = step(jax.random.PRNGKey(2), state, jnp.array([0.0, 1, 0, 0, 0, 1]), env.params)
+    np.testing.assert_array_equal(state.episodes_started, [3, 2 + 1, 2 + 1, 2])
+    # on_rollout reports the rollout's count (the reset's draws in the first one), then
+    # counts from zero; the steps' share of visits is a different figure.
+    rollout = RolloutSummary(*(jnp.zeros((1, n)),) * 7)._replace(level=level[None], done=done[None])
+    state, metrics = jax.jit(env.on_rollout)(state, rollout)
+    np.testing.assert_array_equal(metrics["sampler/episodes_started"], [3, 3, 3, 2])
+    np.testing.assert_array_equal(state.episodes_started, [0, 0, 0, 0])
+    np.testing.assert_allclose(metrics["sampler/visit_fraction"], np.bincount(np.asarray(level), minlength=m) / n)
+    np.testing.assert_allclose(metrics["sampler/weights_last"], metrics["sampler/weights"])
+    _, state, *_ = step(jax.random.PRNGKey(3), state, jnp.array([0.0, 0, 0, 0, 1, 0]), env.params)
+    np.testing.assert_array_equal(state.episodes_started, [0, 0, 0, 1])  # 11 mod 4
+
+
+def test_episodes_started_match_the_rollouts_dones_in_the_world_model_env(wm_env):
+    """DR keeps a level for the whole episode: an episode's level is the next step's."""
+    env = EnsembleBatchEnv(wm_env, make_dr(DRParams()), num_envs=8)
+    _, state = env.reset(jax.random.PRNGKey(0), env.params)
+    initial = np.bincount(np.asarray(state.env.member), minlength=wm_env.num_members)
+
+    def body(state, key):
+        k_act, k_step = jax.random.split(key)
+        obs, state, reward, done, level = env.step(k_step, state, jax.random.randint(k_act, (8,), 0, 2), env.params)
+        return state, (level, done)
+
+    state, (levels, dones) = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 200)))(state)
+    levels, dones, last = np.asarray(levels), np.asarray(dones), np.asarray(state.env.member)
+    expected = initial + np.bincount(levels[1:][dones[:-1]], minlength=wm_env.num_members) \
+        + np.bincount(last[dones[-1]], minlength=wm_env.num_members)
+    np.testing.assert_array_equal(state.episodes_started, expected)
+    assert int(expected.sum()) == 8 + int(dones.sum())
+
+
+def test_chunk_summary_sums_episode_counts_and_keeps_the_last_weights():
+    from powerkit.agents.ppo.train import summarise_chunk, summarise_seeds
+
+    updates = {
+        "loss/total": np.array([1.0, 2.0]), "episodes": np.array([3, 4]), "episode_return_sum": np.array([30.0, 50.0]),
+        "sampler/visit_fraction": np.array([[0.5, 0.5], [0.9, 0.1]]),
+        "sampler/weights": np.array([[0.2, 0.8], [0.6, 0.4]]),
+        "sampler/weights_last": np.array([[0.2, 0.8], [0.6, 0.4]]),
+        "sampler/episodes_started": np.array([[4, 1], [2, 2]], np.int32),
+    }
+    s = summarise_chunk(updates)
+    assert s["episodes"] == 7 and s["episode_return_mean"] == 80 / 7
+    np.testing.assert_allclose(s["sampler/weights"], [0.4, 0.6])  # the interval's mean
+    assert s["sampler/weights_last"] == [0.6, 0.4]  # its last update's
+    assert s["sampler/episodes_started"] == [6.0, 3.0]  # summed, like `episodes`
+    np.testing.assert_allclose(s["sampler/visit_fraction"], [0.7, 0.3])
+    two = summarise_seeds({k: np.stack([v, v]) for k, v in updates.items()}, 2)
+    assert two["sampler/episodes_started"] == [6.0, 3.0] and two["sampler/weights_last"] == [0.6, 0.4]
+
+
+def test_results_report_episodes_started_per_member_over_the_run():
+    from pathlib import Path
+
+    from powerkit.agents.policy import TrainedAgent
+    from powerkit.manifest import load_manifest
+    from powerkit.stages import Agent, AgentStage
+
+    tiny = Path(__file__).parents[1] / "experiments" / "tiny" / "cartpole.yaml"
+    history = [
+        {"env_steps": 100, "episode_return_mean": 10.0, "sampler/visit_fraction": [0.5, 0.5],
+         "sampler/weights": [0.5, 0.5], "sampler/weights_last": [0.5, 0.5], "sampler/episodes_started": [5.0, 3.0]},
+        {"env_steps": 200, "episode_return_mean": 20.0, "sampler/visit_fraction": [0.9, 0.1],
+         "sampler/weights": [0.6, 0.4], "sampler/weights_last": [0.7, 0.3], "sampler/episodes_started": [1.0, 4.0]},
+    ]
+    stage = AgentStage(load_manifest(tiny))
+    agent = stage.results(Agent(TrainedAgent(None, None, history)), {})["agent"]
+    assert agent["episodes_started_per_level"] == [6.0, 7.0]  # the chunks' counts, added up
+    assert agent["sampler_weights_last"] == [0.7, 0.3]
+    assert agent["level_visit_fraction"] == [0.9, 0.1]  # steps, not episodes: the last chunk's
+    # An agent that stepped no level-sampled env has neither.
+    agent = stage.results(Agent(TrainedAgent(None, None, [{"env_steps": 100}])), {})["agent"]
+    assert agent["episodes_started_per_level"] is None and agent["sampler_weights_last"] is None

@@ -126,6 +126,9 @@ class EnsembleEnvState(NamedTuple):
     env: WorldModelState  # batched [N]
     sampler: Any
     score: Any  # the sampler's score's own state (MaxMC's best returns per level), or ()
+    # [num_levels] int32: episodes started in each level since the last ``on_rollout`` (the
+    # levels ``sample`` drew: at ``reset``, then for every env whose episode ended in ``step``).
+    episodes_started: jax.Array
 
 
 class EnsembleBatchEnv:
@@ -155,7 +158,9 @@ class EnsembleBatchEnv:
         return ObsScale.from_gymnax(space)
 
     def _sample_for(self, sampler_state, keys, needs_new, current):
-        """Ask the sampler for a level for each env that starts an episode, one after another."""
+        """Ask the sampler for a level for each env that starts an episode, one after another:
+        in env order, each call gets the sampler state the previous call returned (the state
+        is threaded through the step's draws, not shared by them)."""
 
         def pick(s, inp):
             key, needed, level = inp
@@ -163,6 +168,10 @@ class EnsembleBatchEnv:
 
         sampler_state, levels = jax.lax.scan(pick, sampler_state, (keys, needs_new, current))
         return levels.astype(jnp.int32), sampler_state
+
+    def _count_started(self, levels, started):
+        """``[num_levels]`` count of the envs with ``started`` set, by their (new) level."""
+        return jax.ops.segment_sum(started.astype(jnp.int32), levels, self.num_levels)
 
     def reset(self, key, params: WorldModelEnvParams):
         k_init, k_levels, k_obs = jax.random.split(key, 3)
@@ -175,7 +184,8 @@ class EnsembleBatchEnv:
             jax.random.split(k_obs, self.num_envs), levels, params
         )
         score_state = self.score.init(self.num_levels) if self.score is not None else ()
-        return obs, EnsembleEnvState(env_state, sampler_state, score_state)
+        started = self._count_started(levels, jnp.ones(self.num_envs, bool))  # counted in the first rollout
+        return obs, EnsembleEnvState(env_state, sampler_state, score_state, started)
 
     def step(self, key, state: EnsembleEnvState, action, params: WorldModelEnvParams):
         k_level, k_step, k_sample = jax.random.split(key, 3)
@@ -188,7 +198,8 @@ class EnsembleBatchEnv:
         done = terminated | truncated
         new_member, sampler_state = self._sample_for(state.sampler, jax.random.split(k_sample, n), done, member)
         env_state = env_state._replace(member=new_member)
-        return obs, state._replace(env=env_state, sampler=sampler_state), reward, done, member
+        started = state.episodes_started + self._count_started(new_member, done)
+        return obs, state._replace(env=env_state, sampler=sampler_state, episodes_started=started), reward, done, member
 
     def level_scores(self, per_step: jax.Array, rollout: RolloutSummary) -> LevelScores:
         """Per-level mean of a per-step score over only the steps spent in each level."""
@@ -205,8 +216,15 @@ class EnsembleBatchEnv:
             per_step = jnp.zeros_like(rollout.reward)
         scores = self.level_scores(per_step, rollout)
         sampler_state = self.sampler.update(state.sampler, scores) if self.sampler.uses_scores else state.sampler
+        weights = self.sampler.weights(sampler_state)
+        started = state.episodes_started
+        # A chunk's summary averages metrics over its updates, except `*_last` (the last
+        # update's) and counts such as `sampler/episodes_started` (summed): summarise_chunk.
         metrics = {
-            "sampler/visit_fraction": scores.count / jnp.maximum(scores.count.sum(), 1),
-            "sampler/weights": self.sampler.weights(sampler_state),
+            "sampler/visit_fraction": scores.count / jnp.maximum(scores.count.sum(), 1),  # steps per level
+            "sampler/weights": weights,
+            "sampler/weights_last": weights,
+            "sampler/episodes_started": started,  # episodes per level
         }
-        return state._replace(sampler=sampler_state, score=score_state), metrics
+        return state._replace(sampler=sampler_state, score=score_state,
+                              episodes_started=jnp.zeros_like(started)), metrics

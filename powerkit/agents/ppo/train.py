@@ -248,13 +248,22 @@ def make_chunk(update: Callable, updates_per_chunk: int) -> Callable:
     return chunk
 
 
+# Per-update counts a chunk's summary adds up (``episodes`` too) instead of averaging.
+SUMMED_METRICS = ("sampler/episodes_started",)
+
+
 def summarise_chunk(metrics: dict[str, np.ndarray]) -> dict[str, float]:
-    """Host-side reduction of one chunk's per-update metrics."""
+    """Host-side reduction of one chunk's per-update metrics: the mean over the chunk's
+    updates, except counts (``episodes``, ``SUMMED_METRICS``: the chunk's total) and keys
+    ending in ``_last`` (the value after the chunk's last update)."""
     m = {k: np.asarray(v) for k, v in metrics.items()}
     episodes = float(m.pop("episodes").sum())
     return_sum = float(m.pop("episode_return_sum").sum())
+    summed = {k: m.pop(k).astype(np.float64).sum(0) for k in SUMMED_METRICS if k in m}
+    last = {k: m.pop(k)[-1] for k in [k for k in m if k.endswith("_last")]}
     out = {k: float(v.mean()) for k, v in m.items() if v.ndim <= 1}
     out.update({k: v.mean(0).tolist() for k, v in m.items() if v.ndim > 1})
+    out.update({k: v.tolist() if v.ndim else float(v) for k, v in {**summed, **last}.items()})
     out["episodes"] = episodes
     out["episode_return_mean"] = return_sum / episodes if episodes else float("nan")
     return out
