@@ -16,10 +16,11 @@ from pathlib import Path
 from powerkit.errors import PowerkitError
 
 
-def _print_problems(path: str, problems: Sequence[str]) -> None:
+def _print_problems(path: str, problems: Sequence) -> None:
+    """A header, then one ``file:line:column: path: message`` line per Problem (stderr)."""
     print(f"{path}: {len(problems)} problem(s)", file=sys.stderr)
     for problem in problems:
-        print(problem, file=sys.stderr)
+        print(problem.format_text(), file=sys.stderr)
 
 
 def _split_targets(targets: Sequence[str]) -> tuple[list[str], list[str]]:
@@ -47,11 +48,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         plan = plan_runs(manifests, overrides, out=Path(args.out) if args.out else None)
     except ManifestError as e:
-        for path, problems in getattr(e, "by_path", None) or [(getattr(e, "path", " ".join(manifests)), e.problems)]:
+        by_file = getattr(e, "by_file", None) or [(getattr(e, "path", " ".join(manifests)), e.records)]
+        for path, problems in by_file:
             _print_problems(path, problems)
         return 2
-    for warning in dict.fromkeys(w for run in plan.runs for w in run.resolved.warnings):
-        print(f"warning: {warning}", file=sys.stderr)
+    for warning in plan.warnings:
+        print(warning.format_text(), file=sys.stderr)
     if args.dry_run:
         plan.print()
         return 0
@@ -90,20 +92,52 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from powerkit.manifest import ManifestError, load_sweep
+    from dataclasses import replace
 
-    status = 0
-    for path in args.manifests:
-        try:
-            cells = load_sweep(path, args.overrides or ())
-        except ManifestError as e:
-            _print_problems(path, e.problems)
-            status = 2
-        else:
-            print(f"{path}: ok" + (f" ({len(cells)} sweep cells)" if len(cells) > 1 else ""))
-            for warning in dict.fromkeys(w for cell in cells for w in cell.resolved.warnings):
-                print(f"{path}: warning: {warning}")
+    from powerkit.manifest import check_manifest
+
+    checks = [check_manifest(path, args.overrides or ()) for path in args.manifests]
+
+    def failed(check) -> bool:
+        return bool(check.errors or (args.strict and check.warnings))
+
+    status = 2 if any(failed(c) for c in checks) else 0
+    if args.format == "json":
+        print(json.dumps({
+            "version": 1,
+            "ok": status == 0,
+            "strict": args.strict,
+            "manifests": [{"file": c.file, "ok": not failed(c), "cells": c.n_cells,
+                           "errors": len(c.errors), "warnings": len(c.warnings)} for c in checks],
+            "problems": [p.to_dict() for c in checks for p in c.problems],
+        }, indent=2))
+    elif args.format == "github":
+        for check in checks:
+            for problem in check.problems:
+                print(replace(problem, file=_repo_relative(problem.file)).format_github())
+        errors, warnings = (sum(len(getattr(c, k)) for c in checks) for k in ("errors", "warnings"))
+        print(f"powerkit validate: {len(checks)} manifest(s), {errors} error(s), {warnings} warning(s)"
+              + (" (--strict: warnings fail)" if args.strict and warnings else ""))
+    else:
+        for path, check in zip(args.manifests, checks):
+            if failed(check):
+                _print_problems(path, check.problems)
+                continue
+            print(f"{path}: ok" + (f" ({check.n_cells} sweep cells)" if check.n_cells > 1 else ""))
+            for warning in check.warnings:
+                print(warning.format_text())
     return status
+
+
+def _repo_relative(file: str | None) -> str | None:
+    """GitHub places an annotation by a path relative to the checkout (the working directory)."""
+    if file is None or not os.path.isabs(file):
+        return file
+    try:
+        relative = os.path.relpath(file)
+    except ValueError:  # another drive (Windows)
+        return file
+    return file if relative.startswith("..") else relative
 
 
 def _cmd_plugins(args: argparse.Namespace) -> int:
@@ -179,14 +213,22 @@ def _parser() -> argparse.ArgumentParser:
 
     validate = sub.add_parser(
         "validate", help="check manifests without running anything",
-        description="Check manifests against the registered plugins. Exit 0 if all are "
-        "valid, 2 if any is not.",
+        description="Check manifests (every sweep cell) against the registered plugins, without "
+        "importing JAX. Each problem names FILE:LINE:COLUMN of its YAML node, or the override "
+        "that set it. Exit 0 if all are valid, 2 if any is not (warnings count with --strict).",
     )
     validate.add_argument("manifests", nargs="+", metavar="MANIFEST")
     validate.add_argument(
         "--set", dest="overrides", action="append", metavar="KEY=VALUE",
         help="an override applied to every manifest (repeatable)",
     )
+    validate.add_argument(
+        "--format", choices=("text", "json", "github"), default="text",
+        help="text: FILE:LINE:COLUMN: PATH: MESSAGE lines (default); json: one document on stdout "
+        "(docs/manifest.md); github: GitHub Actions annotations (::error file=...,line=...,col=...::...)",
+    )
+    validate.add_argument("--strict", action="store_true",
+                          help="warnings (e.g. a section the agent ignores) also exit 2")
     validate.set_defaults(func=_cmd_validate)
 
     report = sub.add_parser(

@@ -3,18 +3,22 @@
 Loading goes YAML → OmegaConf (dotlist overrides merged, ``${...}`` interpolations
 resolved) → a plain container → pydantic: first the framework's :class:`Manifest` model,
 then each stage's ``params`` against the params model of the plugin that stage names.
-Every problem found is reported at once, each as ``dotted.yaml.path: message``.
+Every problem found is reported at once, each a :class:`Problem`: the dotted YAML path and a
+message (``dotted.yaml.path: message``), and where it is written — file, line and column of
+the YAML node, or the ``--set`` override or sweep cell that put the value there.
 
 Nothing here imports JAX, so ``powerkit validate`` stays fast and works without it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin
 
@@ -122,7 +126,9 @@ class Manifest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str = Field(
-        ..., pattern=r"^[A-Za-z0-9_.-]+$", description="Run directory name: runs/<name>/<run id>/."
+        ..., pattern=r"^[A-Za-z0-9_-][A-Za-z0-9_.-]*$",
+        description="Run directory name: runs/<name>/<run id>/. Letters, digits, _, . and -, "
+        "not starting with '.' (., .. and hidden names such as the stage cache's .cache).",
     )
     seed: int = Field(0, description="Root PRNG seed of the run.")
     env: StageSpec
@@ -139,6 +145,21 @@ class Manifest(BaseModel):
         "dataset.params.ratio: [5, 100]}: `powerkit run` runs every cell, one run directory each, "
         "reusing cached stages whose inputs are identical.",
     )
+
+    @field_validator("name", mode="before")
+    @classmethod
+    def _name_stays_inside_runs(cls, value: Any) -> Any:
+        # Checked before the pattern, which also refuses these, so the message says why.
+        if isinstance(value, str) and value.startswith("."):
+            if value in (".", ".."):
+                where = "runs/ itself" if value == "." else "the folder above runs/"
+                why = f"runs/{value}/ is {where}, not a folder inside it"
+            else:
+                why = ("names starting with '.' are kept for powerkit's own folders under runs/ "
+                       "(runs/.cache is the stage cache)")
+            raise ValueError(f"{value!r} cannot name a run directory: {why}; "
+                             "start the name with a letter, a digit, '_' or '-'")
+        return value
 
     @field_validator("sweep")
     @classmethod
@@ -175,11 +196,106 @@ STAGE_KINDS: dict[str, str] = {
 }
 
 
-class ManifestError(PowerkitError):
-    """A manifest that cannot be loaded or does not validate; ``problems`` lists every issue."""
+@dataclass(frozen=True)
+class Problem:
+    """One thing ``powerkit validate`` reports: an error, or a warning that does not stop a run.
 
-    def __init__(self, problems: Sequence[str] | str):
-        self.problems: list[str] = [problems] if isinstance(problems, str) else list(problems)
+    ``path`` is the dotted YAML path of the offending value (``""`` for a problem with the
+    file or an override as a whole); ``line`` and ``column`` (1-based) are where its YAML node
+    starts — the key for an unknown field or a section, the mapping that lacks it for a
+    missing key, else the value. A value put there by a ``--set`` override has no position:
+    ``override`` names it instead. A problem only some sweep cells have names the cell
+    (``cell_id`` and ``cell``, its sweep values); a swept value's own problem is positioned at
+    that value in the ``sweep:`` section.
+    """
+
+    message: str
+    path: str = ""
+    file: str | None = None
+    line: int | None = None
+    column: int | None = None
+    severity: Literal["error", "warning"] = "error"
+    override: str | None = None
+    cell_id: str | None = None
+    cell: Mapping[str, Any] | None = None
+    # Where to look in the YAML: the path as a tuple (None: not a path in the manifest) and
+    # which node of it a problem points at ("value", "key", or "parent" for a missing key).
+    loc: Loc | None = dataclasses.field(default=None, repr=False, compare=False)
+    anchor: Literal["value", "key", "parent"] = dataclasses.field(default="value", repr=False, compare=False)
+
+    @property
+    def body(self) -> str:
+        """``path: message`` (or what the problem is about, when it is not a YAML path)."""
+        if self.path:
+            return f"{self.path}: {self.message}"
+        if self.override is not None:
+            return f"override '{self.override}': {self.message}"
+        return self.message
+
+    @property
+    def labels(self) -> str:
+        """What a position cannot say: the override that set the value, the sweep cell."""
+        out = f" (override {self.override})" if self.override is not None and self.path else ""
+        return out + (f" (sweep cell {self.cell_id})" if self.cell_id else "")
+
+    @property
+    def text(self) -> str:
+        """The line of :attr:`ManifestError.problems`: ``dotted.path: message``, no position
+        or override (a problem with the file itself starts with the file, as it always has)."""
+        cell = f" (sweep cell {self.cell_id})" if self.cell_id else ""
+        if not self.path and self.override is None and self.file is not None:
+            where = f"line {self.line}, column {self.column}: " if self.line is not None else ""
+            return f"{self.file}: {where}{self.message}{cell}"
+        return self.body + cell
+
+    @property
+    def where(self) -> str:
+        """``file:line:column``, ``file`` without a position, ``""`` without a file."""
+        if self.file is None:
+            return ""
+        return self.file + (f":{self.line}:{self.column}" if self.line is not None else "")
+
+    def format_text(self) -> str:
+        """``file:line:column: path: message``, the way compilers and linters print problems."""
+        head = f"{self.where}: " if self.where else ""
+        return head + ("warning: " if self.severity == "warning" else "") + self.body + self.labels
+
+    def format_github(self) -> str:
+        """A GitHub Actions workflow command: ``::error file=F,line=L,col=C::path: message``."""
+        props = []
+        if self.file is not None:
+            props.append(f"file={_gh_escape(self.file, prop=True)}")
+            if self.line is not None:
+                props += [f"line={self.line}", f"col={self.column}"]
+        head = f"::{self.severity}" + (" " + ",".join(props) if props else "")
+        return f"{head}::{_gh_escape(self.body + self.labels)}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON shape of one problem (``powerkit validate --format json``)."""
+        return {
+            "file": self.file, "line": self.line, "column": self.column, "path": self.path or None,
+            "message": self.message, "severity": self.severity, "override": self.override,
+            "cell": None if self.cell_id is None else {"id": self.cell_id, "values": _plain(self.cell or {})},
+        }
+
+
+def _gh_escape(text: str, prop: bool = False) -> str:
+    # The escapes of GitHub's workflow-command parser (actions/toolkit, command.ts).
+    text = text.replace("%", "%25").replace("\r", "%0D").replace("\n", "%0A")
+    return text.replace(":", "%3A").replace(",", "%2C") if prop else text
+
+
+class ManifestError(PowerkitError):
+    """A manifest that cannot be loaded or does not validate.
+
+    ``records`` holds every :class:`Problem` (errors, and the warnings found beside them);
+    ``problems`` the errors as ``dotted.path: message`` lines, without positions.
+    """
+
+    def __init__(self, problems: Sequence[str | Problem] | str | Problem):
+        items = [problems] if isinstance(problems, (str, Problem)) else list(problems)
+        self.records: list[Problem] = [p if isinstance(p, Problem) else Problem(p) for p in items]
+        self.problems: list[str] = [p.text for p in self.records if p.severity == "error"]
         super().__init__("\n".join(self.problems))
 
 
@@ -193,6 +309,7 @@ class ResolvedManifest:
     data: dict[str, Any]
     source: Path | None = None
     warnings: tuple[str, ...] = ()  # problems that do not stop a run (a section the agent ignores)
+    warning_records: tuple[Problem, ...] = ()  # the same, as positioned Problems
 
     @property
     def requires(self) -> frozenset[str]:
@@ -222,10 +339,15 @@ def load_manifest(
     ``overrides`` are OmegaConf dotlist entries such as ``agent.params.lr=1e-3``.
     """
     path = Path(path)
-    cfg = _read_yaml(path)
-    cfg = _apply_overrides(cfg, overrides)
-    data = _resolve(cfg)
-    return validate_manifest(data, registry=registry, source=path)
+    origin = _Origin(str(path))
+    try:
+        cfg = _read_yaml(path)
+        origin.read(path, overrides)
+        data = _resolve(_apply_overrides(cfg, overrides))
+        resolved = validate_manifest(data, registry=registry, source=path)
+    except ManifestError as e:
+        raise ManifestError(origin.place_all(e.records)) from None
+    return _with_warnings(resolved, origin.place_all(resolved.warning_records))
 
 
 @dataclass(frozen=True)
@@ -238,58 +360,116 @@ class SweepCell:
     resolved: ResolvedManifest
 
 
+@dataclass(frozen=True)
+class ManifestCheck:
+    """What ``powerkit validate`` finds in one manifest file (see :func:`check_manifest`)."""
+
+    file: str
+    cells: list[SweepCell]  # every cell, validated; empty when any cell has an error
+    problems: list[Problem]  # errors first, then warnings; positioned
+    n_cells: int = 0  # cells in the grid (1 without a sweep; 0 when it was not reached)
+
+    @property
+    def errors(self) -> list[Problem]:
+        return [p for p in self.problems if p.severity == "error"]
+
+    @property
+    def warnings(self) -> list[Problem]:
+        return [p for p in self.problems if p.severity == "warning"]
+
+
 def load_sweep(
     path: str | Path, overrides: Sequence[str] = (), registry: Registry | None = None
 ) -> list[SweepCell]:
     """Every cell of the manifest's ``sweep`` grid, each validated; a manifest without a
     sweep is one cell. Problems of all cells are reported at once (a problem every cell
     shares once, the others with the cell that has them)."""
+    check = check_manifest(path, overrides, registry)
+    if check.errors:
+        raise ManifestError(check.problems)
+    return check.cells
+
+
+def check_manifest(
+    path: str | Path, overrides: Sequence[str] = (), registry: Registry | None = None
+) -> ManifestCheck:
+    """Validate every sweep cell of a manifest file and collect its problems and warnings,
+    positioned; never raises :class:`ManifestError` (``powerkit validate`` is built on it)."""
     import itertools
 
     path = Path(path)
-    cfg = _apply_overrides(_read_yaml(path), overrides)
-    grid: dict[str, list[Any]] = {}
-    if cfg.get("sweep") is not None:
-        sweep = _resolve(OmegaConf.create({"sweep": cfg.sweep}))["sweep"]
-        if not isinstance(sweep, dict) or not all(isinstance(v, list) and v for v in sweep.values()):
-            raise ManifestError("sweep: expected a mapping of override keys to non-empty lists, "
-                                "e.g. {sampler.plugin: [wm, dr], dataset.params.ratio: [5, 100]}")
-        bad = [k for k in sweep if str(k).split(".")[0] in ("sweep", "name")]
-        if bad:
-            raise ManifestError([f"sweep.{k}: cannot be swept" for k in bad])
-        grid = {str(k): v for k, v in sweep.items()}
+    origin = _Origin(str(path))
+    try:
+        cfg = _read_yaml(path)
+        origin.read(path, overrides)
+        cfg = _apply_overrides(cfg, overrides)
+        grid = _sweep_grid(cfg)
+    except ManifestError as e:
+        return ManifestCheck(str(path), [], origin.place_all(e.records))
     base = cfg.copy()
     if "sweep" in base:
         base.pop("sweep")
     names = _short_names(list(grid))
     cells: list[SweepCell] = []
-    problems: list[tuple[str, list[str]]] = []
-    for combo in itertools.product(*grid.values()) if grid else [()]:
-        values = dict(zip(grid, combo))
+    outcomes: list[tuple[str, dict[str, Any], list[Problem]]] = []
+    for combo in itertools.product(*(list(enumerate(v)) for v in grid.values())) if grid else [()]:
+        values = {key: value for key, (_, value) in zip(grid, combo)}
         cell_id = ",".join(f"{names[k]}={_id_value(v)}" for k, v in values.items())
+        # A swept value is written in the sweep section, as item i of its key's list.
+        here = origin.with_sweep([(_key_loc(key), ("sweep", key, i)) for key, (i, _) in zip(grid, combo)])
         cell_cfg = base.copy()
         for key, value in values.items():
             OmegaConf.update(cell_cfg, key, value, merge=False)
         try:
             resolved = validate_manifest(_resolve(cell_cfg), registry=registry, source=path)
         except ManifestError as e:
-            problems.append((cell_id, e.problems))
+            outcomes.append((cell_id, values, here.place_all(e.records)))
             continue
-        cells.append(SweepCell(cell_id, values, resolved))
+        warnings = here.place_all(resolved.warning_records)
+        cells.append(SweepCell(cell_id, values, _with_warnings(resolved, warnings)))
+        outcomes.append((cell_id, values, warnings))
+    problems = _merge_cells(outcomes)
+    failed = any(p.severity == "error" for p in problems)
+    return ManifestCheck(str(path), [] if failed else cells, problems, len(outcomes))
+
+
+def _sweep_grid(cfg: DictConfig) -> dict[str, list[Any]]:
+    if cfg.get("sweep") is None:
+        return {}
+    sweep = _resolve(OmegaConf.create({"sweep": cfg.sweep}))["sweep"]
+    if not isinstance(sweep, dict):
+        raise ManifestError(Problem("expected a mapping of override keys to non-empty lists, "
+                                    "e.g. {sampler.plugin: [wm, dr], dataset.params.ratio: [5, 100]}",
+                                    path="sweep", loc=("sweep",)))
+    problems = [Problem("cannot be swept", path=f"sweep.{k}", loc=("sweep", k), anchor="key")
+                for k in sweep if str(k).split(".")[0] in ("sweep", "name")]
+    problems += [Problem("expected a non-empty list of values, e.g. [wm, dr]", path=f"sweep.{k}",
+                         loc=("sweep", k)) for k, v in sweep.items() if not (isinstance(v, list) and v)]
     if problems:
-        n_cells = len(cells) + len(problems)
-        counts: dict[str, int] = {}
-        for _, ps in problems:
-            for p in dict.fromkeys(ps):
-                counts[p] = counts.get(p, 0) + 1
-        out: list[str] = []
-        for cell_id, ps in problems:
-            for p in ps:
-                line = p if counts[p] == n_cells else f"{p} (sweep cell {cell_id})"
-                if line not in out:
-                    out.append(line)
-        raise ManifestError(out)
-    return cells
+        raise ManifestError(problems)
+    return {str(k): v for k, v in sweep.items()}
+
+
+def _merge_cells(outcomes: list[tuple[str, dict[str, Any], list[Problem]]]) -> list[Problem]:
+    """One list for all cells: a problem every cell has once, the others with their cell."""
+    def same(p: Problem) -> tuple:
+        return (p.severity, p.file, p.line, p.column, p.path, p.message, p.override)
+
+    counts: dict[tuple, int] = {}
+    for _, _, problems in outcomes:
+        for k in dict.fromkeys(same(p) for p in problems):
+            counts[k] = counts.get(k, 0) + 1
+    out: dict[tuple, Problem] = {}
+    for cell_id, values, problems in outcomes:
+        for p in problems:
+            if cell_id and counts[same(p)] != len(outcomes):
+                p = replace(p, cell_id=cell_id, cell=values)
+            out.setdefault((same(p), p.cell_id), p)
+    return sorted(out.values(), key=lambda p: p.severity != "error")
+
+
+def _with_warnings(resolved: ResolvedManifest, warnings: Sequence[Problem]) -> ResolvedManifest:
+    return replace(resolved, warning_records=tuple(warnings), warnings=tuple(w.text for w in warnings))
 
 
 def _short_names(keys: list[str]) -> dict[str, str]:
@@ -321,7 +501,8 @@ def validate_manifest(
     registry = get_registry() if registry is None else registry
     if not isinstance(data, Mapping):
         raise ManifestError(f"a manifest must be a mapping, got {type(data).__name__}")
-    problems: list[tuple[Loc, str]] = []
+    file = None if source is None else str(source)
+    problems: list[tuple[Loc, str, str]] = []  # (loc, message, anchor)
     manifest: Manifest | None = None
     try:
         manifest = Manifest.model_validate(data)
@@ -339,7 +520,7 @@ def validate_manifest(
         try:
             component = registry.get(kind, spec["plugin"])
         except UnknownComponentError as e:
-            problems.append(((stage, "plugin"), str(e)))
+            problems.append(((stage, "plugin"), str(e), "value"))
             continue
         components[stage] = component
         raw = spec.get("params")
@@ -350,20 +531,22 @@ def validate_manifest(
             # The context lets a params model look names up (a score, a network) in this registry.
             params[stage] = component.params.model_validate(raw, context={"registry": registry})
         except ValidationError as e:
-            problems += [(loc, _other_plugins_param(registry, kind, component, stage, loc, message))
-                         for loc, message in _pydantic_problems(e, (stage, "params"), component.params)]
+            problems += [(loc, _other_plugins_param(registry, kind, component, stage, loc, message), anchor)
+                         for loc, message, anchor in _pydantic_problems(e, (stage, "params"), component.params)]
 
-    warnings: list[str] = []
+    warnings: list[tuple[Loc, str, str]] = []
     if manifest is not None:
-        problems += manifest.cross_stage_problems()
+        problems += [(loc, message, "value") for loc, message in manifest.cross_stage_problems()]
         if "agent" in components:
             agent_problems, warnings = _requires_problems(manifest, components["agent"])
             problems += agent_problems
+    records = _sorted_problems(problems, "error", file) + _sorted_problems(warnings, "warning", file)
     if problems or manifest is None:
-        raise ManifestError(_sorted_problems(problems))
+        raise ManifestError(records)
+    warning_records = tuple(records)
     return ResolvedManifest(
-        manifest=manifest, params=params, components=components,
-        data=_plain(data), source=source, warnings=tuple(warnings),
+        manifest=manifest, params=params, components=components, data=_plain(data), source=source,
+        warnings=tuple(w.text for w in warning_records), warning_records=warning_records,
     )
 
 
@@ -377,26 +560,33 @@ OPTIONAL_SECTIONS = {
 }
 
 
-def _requires_problems(manifest: Manifest, agent: Component) -> tuple[list[tuple[Loc, str]], list[str]]:
-    """A section the agent needs but the manifest lacks is a problem; one it has but the
-    agent ignores is a warning (the run goes on without it)."""
+def _requires_problems(manifest: Manifest, agent: Component
+                       ) -> tuple[list[tuple[Loc, str, str]], list[tuple[Loc, str, str]]]:
+    """A section the agent needs but the manifest lacks is a problem (at the mapping that
+    lacks it); one it has but the agent ignores is a warning (at the section's key: the run
+    goes on without it)."""
     problems, warnings = [], []
     for section, (need, what) in OPTIONAL_SECTIONS.items():
         present = getattr(manifest, section) is not None
         if need in agent.requires and not present:
-            problems.append(((section,), f"agent '{agent.name}' {what}"))
+            problems.append(((section,), f"agent '{agent.name}' {what}", "parent"))
         elif present and need not in agent.requires:
-            warnings.append(f"{section}: agent '{agent.name}' does not use {need.replace('_', ' ')} "
-                            f"(it requires: {', '.join(sorted(agent.requires)) or 'nothing'}); the section is ignored")
+            uses = ", ".join(sorted(agent.requires)) or "nothing"
+            ignored = (f"agent '{agent.name}' does not use {need.replace('_', ' ')} "
+                       f"(it requires: {uses}); the section is ignored")
+            warnings.append(((section,), ignored, "key"))
     return problems, warnings
 
 
 def _read_yaml(path: Path) -> DictConfig:
+    def problem(message: str, **where: Any) -> ManifestError:
+        return ManifestError(Problem(message, file=str(path), **where))
+
     if path.is_dir():
-        raise ManifestError(f"{path}: is a directory; give a manifest file (e.g. {path}/manifest.yaml)")
+        raise problem(f"is a directory; give a manifest file (e.g. {path}/manifest.yaml)")
     if not path.is_file():
         hint = "" if path.suffix or "/" in str(path) else " (an override needs KEY=VALUE, e.g. agent.params.lr=1e-3)"
-        raise ManifestError(f"{path}: no such manifest file{hint}")
+        raise problem(f"no such manifest file{hint}")
     try:
         # OmegaConf.load, not yaml.safe_load: it reads `1e-3` as a float and rejects
         # duplicate keys, the same YAML dialect as the dotlist overrides.
@@ -404,19 +594,16 @@ def _read_yaml(path: Path) -> DictConfig:
     except yaml.YAMLError as e:
         raise ManifestError(_yaml_problem(path, e)) from None
     except (OSError, UnicodeDecodeError) as e:
-        raise ManifestError(f"{path}: cannot read: {e}") from None
+        raise problem(f"cannot read: {e}") from None
     except OmegaConfBaseException as e:
-        raise ManifestError(f"{path}: {_first_line(e)}") from None
+        raise problem(_first_line(e)) from None
     if not isinstance(cfg, DictConfig):
-        raise ManifestError(
-            f"{path}: a manifest must be a mapping of keys to values, got a list"
-        )
+        raise problem("a manifest must be a mapping of keys to values, got a list", line=1, column=1)
     return cfg
 
 
-def _yaml_problem(path: Path, e: yaml.YAMLError) -> str:
+def _yaml_problem(path: Path, e: yaml.YAMLError) -> Problem:
     mark = getattr(e, "problem_mark", None)
-    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
     problem = getattr(e, "problem", None) or str(e)
     context = getattr(e, "context", None)
     context_mark = getattr(e, "context_mark", None)
@@ -424,7 +611,8 @@ def _yaml_problem(path: Path, e: yaml.YAMLError) -> str:
         problem += f" ({context} at line {context_mark.line + 1})"
     elif context:
         problem += f" ({context})"
-    return f"{path}: {where}YAML syntax error: {problem}"
+    return Problem(f"YAML syntax error: {problem}", file=str(path),
+                   line=None if mark is None else mark.line + 1, column=None if mark is None else mark.column + 1)
 
 
 def _apply_overrides(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
@@ -432,7 +620,7 @@ def _apply_overrides(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
     for override in overrides:
         key, sep, _ = override.partition("=")
         if not sep or not key.strip():
-            problems.append(f"override '{override}': expected KEY=VALUE, e.g. agent.params.lr=1e-3")
+            problems.append(Problem("expected KEY=VALUE, e.g. agent.params.lr=1e-3", override=override))
             continue
         try:
             if "[" in key:  # a list item, written as problems name it: world_model.params.hidden_sizes[0]=64
@@ -442,9 +630,9 @@ def _apply_overrides(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
             else:
                 cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override]))
         except yaml.YAMLError as e:
-            problems.append(f"override '{override}': cannot parse the value: {_yaml_text(e)}")
+            problems.append(Problem(f"cannot parse the value: {_yaml_text(e)}", override=override))
         except (OmegaConfBaseException, TypeError, ValueError) as e:
-            problems.append(f"override '{override}': {_first_line(e)}")
+            problems.append(Problem(_first_line(e), override=override))
     if problems:
         raise ManifestError(problems)
     assert isinstance(cfg, DictConfig)
@@ -452,19 +640,19 @@ def _apply_overrides(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
 
 
 def _resolve(cfg: DictConfig) -> dict[str, Any]:
-    problems: list[str] = []
+    problems: list[Problem] = []
     _check_interpolations(cfg, OmegaConf.to_container(cfg, resolve=False), (), problems)
     if problems:
         raise ManifestError(problems)
     try:
         data = OmegaConf.to_container(cfg, resolve=True)
     except OmegaConfBaseException as e:  # pragma: no cover - the walk above finds these first
-        raise ManifestError(f"{getattr(e, 'full_key', '') or '<manifest>'}: {_first_line(e)}")
+        raise ManifestError(Problem(_first_line(e), path=getattr(e, "full_key", "") or "<manifest>"))
     assert isinstance(data, dict)
     return data
 
 
-def _check_interpolations(node: Any, raw: Any, loc: Loc, problems: list[str]) -> None:
+def _check_interpolations(node: Any, raw: Any, loc: Loc, problems: list[Problem]) -> None:
     """Resolve every leaf one by one, so each broken ``${...}`` is reported with its path."""
     items = raw.items() if isinstance(raw, dict) else enumerate(raw)
     for key, raw_value in items:
@@ -472,15 +660,150 @@ def _check_interpolations(node: Any, raw: Any, loc: Loc, problems: list[str]) ->
         try:
             value = node[key]
         except MissingMandatoryValue:
-            problems.append(f"{_path(here)}: missing value (???)")
+            problems.append(Problem("missing value (???)", path=_path(here), loc=here))
             continue
         except OmegaConfBaseException as e:
-            problems.append(
-                f"{_path(here)}: cannot resolve interpolation {raw_value}: {_first_line(e)}"
-            )
+            problems.append(Problem(f"cannot resolve interpolation {raw_value}: {_first_line(e)}",
+                                    path=_path(here), loc=here))
             continue
         if isinstance(raw_value, (dict, list)) and isinstance(value, (DictConfig, ListConfig)):
             _check_interpolations(value, raw_value, here, problems)
+
+
+# --- positions: where each value was written -------------------------------------------
+
+
+class _Origin:
+    """Where a manifest's values come from: the YAML nodes of its file (PyYAML's own marks),
+    the ``--set`` overrides, and for a sweep cell, its values in the ``sweep:`` section."""
+
+    def __init__(self, file: str):
+        self.file = file
+        self.root: yaml.Node | None = None
+        self.overrides: list[tuple[str, list[Loc]]] = []  # each override and the paths it sets
+        self.sweep: list[tuple[Loc, Loc]] = []  # (swept key, where the cell's value is written)
+
+    def read(self, path: Path, overrides: Sequence[str]) -> None:
+        try:
+            self.root = yaml.compose(path.read_text(), Loader=yaml.SafeLoader)
+        except (yaml.YAMLError, OSError, UnicodeDecodeError):  # positions help; OmegaConf read the file
+            self.root = None
+        self.overrides = [(o, _override_leaves(o)) for o in overrides]
+
+    def with_sweep(self, sweep: list[tuple[Loc, Loc]]) -> _Origin:
+        other = _Origin(self.file)
+        other.root, other.overrides, other.sweep = self.root, self.overrides, sweep
+        return other
+
+    def place_all(self, problems: Sequence[Problem]) -> list[Problem]:
+        """Each problem placed; errors before warnings, each stage's together (in the order
+        a manifest is written: name, seed, env, ... evaluate), by line within a stage."""
+        placed = [self.place(p) for p in problems]
+
+        def order(p: Problem) -> tuple:
+            top = p.loc[0] if p.loc else None
+            group = _TOP_ORDER.index(top) if top in _TOP_ORDER else len(_TOP_ORDER)
+            return (p.severity != "error", group if p.loc is not None else -1,
+                    p.line is None, p.line or 0, p.column or 0)
+
+        return sorted(placed, key=order)
+
+    def place(self, problem: Problem) -> Problem:
+        """The problem with its file and position, or the override that set its value."""
+        file = self.file if problem.file is None else problem.file
+        loc = problem.loc
+        if loc is None:  # a problem with the file or an override as a whole
+            return replace(problem, file=file)
+        in_file = _walk(self.root, loc)[2]
+
+        def sets(leaf: Loc) -> bool:
+            # The value at loc was written by whoever set leaf: leaf is loc or above it (a
+            # replaced value), or below it where the file has nothing (it made the mapping).
+            return bool(loc) and (loc[: len(leaf)] == leaf or (leaf[: len(loc)] == loc and not in_file))
+
+        # Sweep values are applied after the overrides, so they win.
+        for leaf, written in self.sweep:
+            if sets(leaf):
+                line, column = _position(self.root, written, "value")
+                return replace(problem, file=file, line=line, column=column)
+        for override, leaves in reversed(self.overrides):
+            if any(sets(leaf) for leaf in leaves):
+                return replace(problem, file=file, override=override, line=None, column=None)
+        line, column = _position(self.root, loc, problem.anchor)
+        message = problem.message
+        _, node, found = _walk(self.root, loc)
+        if (found and problem.anchor == "value" and isinstance(node, yaml.ScalarNode) and "${" in node.value
+                and node.value not in message):
+            message += f" (from {node.value})"  # the file shows the interpolation, not its value
+        return replace(problem, file=file, line=line, column=column, message=message)
+
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+def _child(node: yaml.Node, part: str | int) -> tuple[yaml.Node | None, yaml.Node] | None:
+    """``(key node, value node)`` of ``part`` in a mapping (or ``(None, item)`` in a sequence)."""
+    if isinstance(node, yaml.MappingNode):
+        merged: list[yaml.Node] = []
+        for key, value in node.value:
+            if key.tag == _MERGE_TAG:  # `<<: *defaults`: looked in after the mapping's own keys
+                merged += value.value if isinstance(value, yaml.SequenceNode) else [value]
+            elif isinstance(key, yaml.ScalarNode) and key.value == str(part):
+                return key, value
+        for other in merged:
+            if (hit := _child(other, part)) is not None:
+                return hit
+    elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and -len(node.value) <= part < len(node.value):
+        return None, node.value[part]
+    return None
+
+
+def _walk(root: yaml.Node | None, loc: Loc) -> tuple[yaml.Node | None, yaml.Node | None, bool]:
+    """The key and value nodes at ``loc`` (or of its deepest ancestor in the file), and
+    whether the file has ``loc`` itself."""
+    key, node, i = None, root, 0
+    while node is not None and i < len(loc):
+        hit = _child(node, loc[i])
+        if hit is None and i + 1 < len(loc) and _child(node, loc[i + 1]) is not None:
+            i += 1  # pydantic names a union member by its class: not a key in the YAML
+            continue
+        if hit is None:
+            return key, node, False
+        (key, node), i = hit, i + 1
+    return key, node, node is not None
+
+
+def _position(root: yaml.Node | None, loc: Loc, anchor: str) -> tuple[int | None, int | None]:
+    """1-based ``(line, column)`` of the node a problem at ``loc`` points at."""
+    target = loc[:-1] if anchor == "parent" and loc else loc
+    key, node, found = _walk(root, target)
+    node = key if found and anchor == "key" and key is not None else node
+    if node is None:
+        return None, None
+    return node.start_mark.line + 1, node.start_mark.column + 1
+
+
+def _key_loc(key: str) -> Loc:
+    """``"world_model.params.hidden_sizes[0]"`` → ``("world_model", "params", "hidden_sizes", 0)``."""
+    return tuple(int(t[1:-1]) if t.startswith("[") else t for t in re.findall(r"\[-?\d+\]|[^.\[\]]+", key))
+
+
+def _override_leaves(override: str) -> list[Loc]:
+    """The paths an override sets: its key, or each leaf of a mapping it merges in."""
+    key, sep, value = override.partition("=")
+    if not sep or not key.strip():
+        return []
+    try:
+        parsed = OmegaConf.to_container(OmegaConf.from_dotlist([f"v={value}"]), resolve=False)["v"]
+    except (OmegaConfBaseException, yaml.YAMLError, TypeError, ValueError):  # _apply_overrides reports it
+        parsed = None
+
+    def leaves(loc: Loc, value: Any) -> list[Loc]:
+        if isinstance(value, dict) and value:  # a mapping merges: it sets only its leaves
+            return [leaf for k, v in value.items() for leaf in leaves(loc + (k,), v)]
+        return [loc]
+
+    return leaves(_key_loc(key.strip()), parsed)
 
 
 # --- pydantic errors → YAML paths ------------------------------------------------------
@@ -488,15 +811,17 @@ def _check_interpolations(node: Any, raw: Any, loc: Loc, problems: list[str]) ->
 
 def _pydantic_problems(
     error: ValidationError, prefix: Loc, model: type[BaseModel]
-) -> list[tuple[Loc, str]]:
+) -> list[tuple[Loc, str, str]]:
+    """``(loc, message, anchor)`` per error; the anchor is the YAML node a position names."""
     out = []
     for e in error.errors(include_url=False):
         loc = tuple(e["loc"])
         kind = e["type"]
+        anchor = "value"
         if kind == "missing":
-            message = "field required"
+            message, anchor = "field required", "parent"  # at the mapping that lacks the key
         elif kind == "extra_forbidden":
-            message = "unknown field"
+            message, anchor = "unknown field", "key"
             close = difflib.get_close_matches(str(loc[-1]), _field_names(model, loc[:-1]), n=1)
             if close:
                 message += f" (did you mean '{close[0]}'?)"
@@ -511,7 +836,7 @@ def _pydantic_problems(
             message = message.removeprefix("Value error, ")
             if kind not in ("value_error", "assertion_error") and "input" in e:
                 message += f" (got {_short_repr(e['input'])})"
-        out.append((prefix + loc, message))
+        out.append((prefix + loc, message, anchor))
     return out
 
 
@@ -525,7 +850,8 @@ def _other_plugins_param(registry: Registry, kind: str, component: Component, st
               if c.name != component.name and c.params is not None and loc[2] in c.params.model_fields]
     if not owners:
         return message
-    return (f"unknown field: a param of {kind} plugin '{owners[0]}', not of '{component.name}' "
+    which = f"plugin '{owners[0]}'" if len(owners) == 1 else "plugins " + ", ".join(f"'{o}'" for o in owners)
+    return (f"unknown field: a param of {kind} {which}, not of '{component.name}' "
             f"(if it is left over from switching plugins, clear the old params with {stage}.params=null)")
 
 
@@ -582,14 +908,16 @@ def _is_model(tp: Any) -> bool:
 _TOP_ORDER = list(Manifest.model_fields)
 
 
-def _sorted_problems(problems: list[tuple[Loc, str]]) -> list[str]:
+def _sorted_problems(problems: list[tuple[Loc, str, str]], severity: Literal["error", "warning"],
+                     file: str | None) -> list[Problem]:
     # Grouped in the order a manifest is written (name, seed, env, ... evaluate), so the
     # problems of one stage sit together even though they come from two validation passes.
-    def key(item: tuple[Loc, str]) -> int:
+    def key(item: tuple[Loc, str, str]) -> int:
         top = item[0][0] if item[0] else ""
         return _TOP_ORDER.index(top) if top in _TOP_ORDER else len(_TOP_ORDER)
 
-    return [f"{_path(loc) or '<manifest>'}: {msg}" for loc, msg in sorted(problems, key=key)]
+    return [Problem(msg, path=_path(loc) or "<manifest>", file=file, severity=severity, loc=loc, anchor=anchor)
+            for loc, msg, anchor in sorted(problems, key=key)]
 
 
 def _path(loc: Loc) -> str:

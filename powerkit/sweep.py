@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Sequence
 
 from powerkit.errors import PowerkitError
-from powerkit.manifest import ManifestError, ResolvedManifest, load_sweep
+from powerkit.manifest import ManifestError, Problem, ResolvedManifest, check_manifest
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,7 @@ class RunPlan:
     root: Path
     runs: list[PlannedRun]
     single: bool  # one manifest without a sweep: its run directory is ``root`` itself
+    warnings: list[Problem] = field(default_factory=list)  # of every manifest, as validate reports them
 
     def print(self) -> None:
         """One line per run (plain text: directories are long and must not be wrapped)."""
@@ -45,15 +46,18 @@ class RunPlan:
 
 def plan_runs(manifests: Sequence[str | Path], overrides: Sequence[str] = (), out: Path | None = None) -> RunPlan:
     """Validate every cell of every manifest and give each a run directory."""
-    cells_by_manifest, failed = [], []
+    cells_by_manifest, failed, warnings = [], [], []
     for path in manifests:
-        try:
-            cells_by_manifest.append((Path(path), load_sweep(path, overrides)))
-        except ManifestError as e:  # every manifest's problems, as validate reports them
-            failed.append((str(path), e.problems))
+        check = check_manifest(path, overrides)
+        if check.errors:  # every manifest's problems, as validate reports them
+            failed.append((str(path), check.problems))
+        else:
+            cells_by_manifest.append((Path(path), check.cells))
+            warnings += check.warnings
     if failed:
         error = ManifestError([p for _, problems in failed for p in problems])
-        error.path, error.by_path = failed[0][0], failed
+        error.path, error.by_file = failed[0][0], failed
+        error.by_path = [(path, [p.text for p in problems if p.severity == "error"]) for path, problems in failed]
         raise error
     names = [cells[0].resolved.manifest.name for _, cells in cells_by_manifest]
     if len(set(names)) != len(names):
@@ -76,7 +80,7 @@ def plan_runs(manifests: Sequence[str | Path], overrides: Sequence[str] = (), ou
             else:
                 run_dir = root / cell.resolved.manifest.name / (cell.id or "run")
             runs.append(PlannedRun(path, cell.id, cell.values, cell.resolved, run_dir))
-    return RunPlan(root, runs, single)
+    return RunPlan(root, runs, single, warnings)
 
 
 @dataclass

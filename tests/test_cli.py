@@ -49,10 +49,11 @@ def test_validate_reports_every_problem_and_exits_2(good, bad, capsys):
     assert main(["validate", good, bad]) == 2
     out, err = capsys.readouterr()
     assert out == f"{good}: ok\n"
+    # Each problem as compilers print them: FILE:LINE:COLUMN: PATH: MESSAGE.
     assert err.splitlines() == [
         f"{bad}: 2 problem(s)",
-        "world_model.params.epocs: unknown field (did you mean 'epochs'?)",
-        f"sampler.plugin: unknown sampler 'plr_v9' (available: {', '.join(get_registry().names('sampler'))})",
+        f"{bad}:4:37: world_model.params.epocs: unknown field (did you mean 'epochs'?)",
+        f"{bad}:5:19: sampler.plugin: unknown sampler 'plr_v9' (available: {', '.join(get_registry().names('sampler'))})",
     ]
 
 
@@ -61,6 +62,9 @@ def test_validate_applies_set_overrides(good, capsys):
     assert main(["validate", good, "--set", "agent.params.lr=-1"]) == 2
     err = capsys.readouterr().err
     assert "agent.params.lr: Input should be greater than 0" in err
+    # The value is the override's, not the file's: the override is named instead of a line.
+    assert err.splitlines()[-1] == (
+        f"{good}: agent.params.lr: Input should be greater than 0 (got -1) (override agent.params.lr=-1)")
 
 
 def test_validate_missing_file(tmp_path, capsys):
@@ -71,15 +75,139 @@ def test_validate_missing_file(tmp_path, capsys):
     ]
 
 
-def test_validate_does_not_import_jax(good):
+def test_validate_does_not_import_jax(good, bad):
     code = (
-        "import sys; from powerkit.cli import main; rc = main(['validate', sys.argv[1]]); "
+        "import sys; from powerkit.cli import main; rc = main(['validate', *sys.argv[1:]]); "
         "assert 'jax' not in sys.modules, 'validate imported jax'; sys.exit(rc)"
     )
     proc = subprocess.run([sys.executable, "-c", code, good], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == f"{good}: ok"
+    # Neither do the CI formats, on a manifest with problems.
+    proc = subprocess.run([sys.executable, "-c", code, good, bad, "--format", "github"], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout.startswith(f"::error file={bad.replace(':', '%3A')},line=4,col=37::")
+
+
+# --- CI formats, --strict, the pre-commit hook ----------------------------------------
+
+# bc learns from the dataset alone: the world_model and sampler sections are warnings.
+WARNS = VALID.replace("agent: {plugin: ppo_rnn, params: {total_timesteps: 1000}}", "agent: {plugin: bc}")
+
+
+@pytest.fixture
+def warns(tmp_path):
+    path = tmp_path / "warns.yaml"
+    path.write_text(WARNS)
+    return str(path)
+
+
+def test_validate_json_format(good, bad, warns, capsys):
+    assert main(["validate", good, bad, warns, "--format", "json", "--set", "seed=5"]) == 2
+    out, err = capsys.readouterr()
+    assert err == ""
+    report = json.loads(out)  # stdout is the one JSON document
+    assert (report["version"], report["ok"], report["strict"]) == (1, False, False)
+    assert report["manifests"] == [
+        {"file": good, "ok": True, "cells": 1, "errors": 0, "warnings": 0},
+        {"file": bad, "ok": False, "cells": 1, "errors": 2, "warnings": 0},
+        {"file": warns, "ok": True, "cells": 1, "errors": 0, "warnings": 2},
+    ]
+    epocs, plugin, wm, sampler = report["problems"]
+    assert epocs == {
+        "file": bad, "line": 4, "column": 37, "path": "world_model.params.epocs",
+        "message": "unknown field (did you mean 'epochs'?)", "severity": "error",
+        "override": None, "cell": None,
+    }
+    assert (plugin["line"], plugin["column"], plugin["path"], plugin["severity"]) == (5, 19, "sampler.plugin", "error")
+    assert plugin["message"].startswith("unknown sampler 'plr_v9' (available: ")
+    assert {k: wm[k] for k in ("file", "line", "column", "path", "severity")} == {
+        "file": warns, "line": 4, "column": 1, "path": "world_model", "severity": "warning"}
+    assert wm["message"] == "agent 'bc' does not use world models (it requires: dataset); the section is ignored"
+    assert (sampler["line"], sampler["path"]) == (5, "sampler")
+    # Positions omitted for an override's value; a swept value names its cell.
+    assert main(["validate", good, "--format", "json", "--set", "agent.params.lr=-1"]) == 2
+    [problem] = json.loads(capsys.readouterr().out)["problems"]
+    assert (problem["line"], problem["column"], problem["override"]) == (None, None, "agent.params.lr=-1")
+    sweep = Path(good).with_name("sweep.yaml")
+    sweep.write_text(VALID + "sweep:\n  evaluate.params.episodes: [5, 0]\n")
+    assert main(["validate", str(sweep), "--format", "json"]) == 2
+    report = json.loads(capsys.readouterr().out)
+    assert report["manifests"][0]["cells"] == 2
+    [problem] = report["problems"]
+    assert (problem["line"], problem["column"], problem["path"]) == (9, 33, "evaluate.params.episodes")
+    assert problem["cell"] == {"id": "episodes=0", "values": {"evaluate.params.episodes": 0}}
+
+
+def test_validate_github_format(good, bad, warns, capsys):
+    assert main(["validate", good, bad, warns, "--format", "github", "--set", "seed=x"]) == 2
+    out, err = capsys.readouterr()
+    assert err == ""
+    lines = out.splitlines()
+    esc = bad.replace(":", "%3A").replace(",", "%2C")  # a property value escapes : and ,
+    assert f"::error file={esc},line=4,col=37::world_model.params.epocs: unknown field (did you mean 'epochs'?)" in lines
+    assert any(line.startswith(f"::error file={esc},line=5,col=19::sampler.plugin: unknown sampler 'plr_v9'")
+               for line in lines)
+    # An override's problem is an annotation on the file, without a line.
+    seed = "seed: Input should be a valid integer, unable to parse string as an integer (got 'x') (override seed=x)"
+    assert f"::error file={good.replace(':', '%3A')}::{seed}" in lines
+    assert lines[-1] == "powerkit validate: 3 manifest(s), 5 error(s), 0 warning(s)"
+    assert main(["validate", warns, "--format", "github"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == (f"::warning file={warns.replace(':', '%3A')},line=4,col=1::world_model: agent 'bc' "
+                        "does not use world models (it requires: dataset); the section is ignored")
+    assert [line.split(" ", 1)[0] for line in lines[:2]] == ["::warning", "::warning"]
+
+
+def test_github_annotations_name_files_relative_to_the_checkout(good, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    Path("m.yaml").write_text(Path(good).read_text().replace("episodes: 5", "episodes: 0%"))
+    assert main(["validate", str(tmp_path / "m.yaml"), "--format", "github"]) == 2
+    line = capsys.readouterr().out.splitlines()[0]
+    assert line.startswith("::error file=m.yaml,line=7,col=49::evaluate.params.episodes: ")
+    assert "'0%25'" in line  # the message escapes %
+
+
+def test_warnings_pass_unless_strict(warns, capsys):
+    assert main(["validate", warns]) == 0
+    out, err = capsys.readouterr()
+    assert err == ""
+    assert out.splitlines() == [
+        f"{warns}: ok",
+        (f"{warns}:4:1: warning: world_model: agent 'bc' does not use world models (it requires: dataset); "
+         "the section is ignored"),
+        f"{warns}:5:1: warning: sampler: agent 'bc' does not use sampler (it requires: dataset); the section is ignored",
+    ]
+    assert main(["validate", warns, "--strict"]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert err.splitlines()[0] == f"{warns}: 2 problem(s)"
+    assert err.splitlines()[1].startswith(f"{warns}:4:1: warning: world_model: ")
+    assert main(["validate", warns, "--strict", "--format", "json"]) == 2
+    report = json.loads(capsys.readouterr().out)
+    assert (report["ok"], report["strict"], report["manifests"][0]["ok"]) == (False, True, False)
+    assert {p["severity"] for p in report["problems"]} == {"warning"}  # still warnings, but they fail
+    assert main(["validate", warns, "--strict", "--format", "github"]) == 2
+    assert capsys.readouterr().out.splitlines()[-1].endswith("(--strict: warnings fail)")
+
+
+def test_pre_commit_hook_runs_validate_in_the_users_environment_on_manifests():
+    import re
+
+    import yaml
+
+    root = Path(__file__).parents[1]
+    [hook] = yaml.safe_load((root / ".pre-commit-hooks.yaml").read_text())
+    assert (hook["id"], hook["entry"], hook["language"]) == ("powerkit-validate", "powerkit validate", "system")
+    files = re.compile(hook["files"])
+    manifests = [str(p.relative_to(root)) for p in (root / "experiments").rglob("*.yaml")]
+    assert manifests and all(files.search(m) for m in manifests)
+    for other in (".pre-commit-config.yaml", ".github/workflows/ci.yml", "docs/mkdocs.yml", "README.md",
+                  "experiments/notes.md", "myexperiments/x.yaml"):
+        assert not files.search(other), other
+    assert files.search("sub/experiments/x.yml")
 
 
 @pytest.fixture
@@ -121,7 +249,9 @@ def test_run_with_an_invalid_manifest_exits_2_without_running(bad, good, tmp_pat
     bad2 = tmp_path / "bad2.yaml"
     bad2.write_text(Path(good).read_text().replace("episodes: 5", "episodes: many"))
     assert main(["run", bad, "seed=1"]) == 2
-    assert f"{bad}: 2 problem(s)" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"{bad}: 2 problem(s)" in err
+    assert f"{bad}:4:37: world_model.params.epocs: unknown field" in err.splitlines()[1]  # as validate prints it
     assert fake_pipeline == []
     # A study of several manifests reports every bad one, as validate does.
     assert main(["run", bad, good, str(bad2), "--dry-run"]) == 2
@@ -163,3 +293,21 @@ def test_usage_error_exits_2(good, capsys):
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == 2
+
+
+def test_ci_docs_show_the_json_shape_and_the_hooks_pattern(good, bad, capsys):
+    import re
+
+    import yaml
+
+    root = Path(__file__).parents[1]
+    doc = (root / "docs" / "manifest.md").read_text()
+    section = doc.split("## Validating manifests in CI", 1)[1].split("\n## ", 1)[0]
+    [documented] = [json.loads(b) for b in re.findall(r"```json\n(.*?)```", section, re.DOTALL)]
+    assert main(["validate", good, bad, "--format", "json", "--set", "seed=1"]) == 2
+    actual = json.loads(capsys.readouterr().out)
+    assert documented.keys() == actual.keys()
+    assert documented["manifests"][0].keys() == actual["manifests"][0].keys()
+    assert all(p.keys() == actual["problems"][0].keys() for p in documented["problems"])
+    [hook] = yaml.safe_load((root / ".pre-commit-hooks.yaml").read_text())
+    assert section.count(hook["files"]) >= 3  # the CI snippet, the hook's description, the local hook

@@ -13,7 +13,9 @@ from powerkit.manifest import (
     STAGE_KINDS,
     Manifest,
     ManifestError,
+    Problem,
     ResolvedManifest,
+    check_manifest,
     load_manifest,
     manifest_json_schema,
 )
@@ -69,6 +71,26 @@ def problems_of(path, registry, overrides=()):
     return err.value.problems
 
 
+def records_of(path, registry, overrides=()):
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, overrides, registry=registry)
+    return err.value.records
+
+
+def pos(path, needle: str, nth: int = 1) -> tuple[int, int]:
+    """1-based (line, column) of the nth occurrence of ``needle`` in the file."""
+    text = Path(path).read_text()
+    at = -1
+    for _ in range(nth):
+        at = text.index(needle, at + 1)
+    line = text.count("\n", 0, at) + 1
+    return line, at - (text.rfind("\n", 0, at) + 1) + 1
+
+
+def where(problem: Problem) -> tuple[int | None, int | None]:
+    return problem.line, problem.column
+
+
 def r(old: str, new: str) -> dict[str, str]:
     return {old: new}
 
@@ -92,6 +114,11 @@ def test_valid_manifest_loads_with_typed_params(write, registry):
 def test_unknown_field_suggests_the_close_name(write, registry):
     path = write(**r("{total_timesteps: 1000}", "{total_timesteps: 1000, lrr: 0.1}"))
     assert problems_of(path, registry) == ["agent.params.lrr: unknown field (did you mean 'lr'?)"]
+    # Positioned at the unknown key itself: line 17, column 35 of the file.
+    [problem] = records_of(path, registry)
+    assert (problem.file, problem.line, problem.column) == (str(path), 17, 35) == (str(path), *pos(path, "lrr"))
+    assert (problem.path, problem.severity, problem.override) == ("agent.params.lrr", "error", None)
+    assert problem.format_text() == f"{path}:17:35: agent.params.lrr: unknown field (did you mean 'lr'?)"
 
 
 def test_unknown_field_without_a_close_name_has_no_hint(write, registry):
@@ -104,6 +131,8 @@ def test_unknown_field_deep_in_nested_params(write, registry):
     assert problems_of(path, registry) == [
         "dataset.params.ppo.gama: unknown field (did you mean 'gamma'?)"
     ]
+    [problem] = records_of(path, registry)
+    assert where(problem) == pos(path, "gama")
 
 
 def test_wrong_type_keeps_pydantic_message(write, registry):
@@ -111,12 +140,17 @@ def test_wrong_type_keeps_pydantic_message(write, registry):
     [problem] = problems_of(path, registry)
     assert problem.startswith("agent.params.lr: Input should be a valid number")
     assert "'fast'" in problem
+    # A bad value is positioned at the value (where the fix goes), not at its key.
+    [record] = records_of(path, registry)
+    assert where(record) == pos(path, "fast") == (17, 39)
+    assert record.message.startswith("Input should be a valid number") and record.path == "agent.params.lr"
 
 
 def test_list_items_are_addressed_by_index(write, registry):
     path = write(**r("{epochs: 1}", "{epochs: 1, hidden_sizes: [64, wide]}"))
     [problem] = problems_of(path, registry)
     assert problem.startswith("world_model.params.hidden_sizes[1]: Input should be a valid integer")
+    assert where(records_of(path, registry)[0]) == pos(path, "wide")
 
 
 def test_missing_stage(write, registry):
@@ -133,9 +167,15 @@ def test_stage_that_is_not_a_mapping(write, registry):
 
 
 def test_missing_plugin_key(write, registry):
-    assert problems_of(write(**r("  plugin: dr\n", "  params: {}\n")), registry) == [
-        "sampler.plugin: field required"
-    ]
+    path = write(**r("  plugin: dr\n", "  params: {}\n"))
+    assert problems_of(path, registry) == ["sampler.plugin: field required"]
+    # A missing key has no node: the position is the mapping that lacks it (sampler's, line 14).
+    [problem] = records_of(path, registry)
+    assert where(problem) == (14, 3) == pos(path, "params: {}")
+    # A missing section: the top-level mapping lacks it.
+    text = VALID.replace("sampler:\n  plugin: dr\n", "")
+    [problem] = records_of(write("# a comment first\n" + text, name="nosampler.yaml"), registry)
+    assert problem.path == "sampler" and where(problem) == (2, 1)
 
 
 def test_unknown_plugin_lists_the_available_ones(write, registry):
@@ -164,6 +204,29 @@ def test_ensemble_fields_are_checked(write, registry):
 def test_bad_name_is_reported(write, registry):
     [problem] = problems_of(write(**r("name: tiny-cartpole", "name: tiny cartpole")), registry)
     assert problem.startswith("name: String should match pattern")
+
+
+@pytest.mark.parametrize("name, why", [
+    (".", "runs/./ is runs/ itself"),
+    ("..", "runs/../ is the folder above runs/"),
+    (".cache", ("names starting with '.' are kept for powerkit's own folders under runs/ "
+                "(runs/.cache is the stage cache)")),
+    (".hidden", "names starting with '.' are kept"),
+])
+def test_a_name_that_leaves_runs_or_takes_a_powerkit_folder_is_refused(write, registry, name, why):
+    path = write(**r("name: tiny-cartpole", f"name: '{name}'"))
+    [problem] = records_of(path, registry)
+    assert problem.path == "name" and where(problem) == (1, 7)
+    assert problem.message.startswith(f"{name!r} cannot name a run directory: {why}")
+    assert problem.message.endswith("start the name with a letter, a digit, '_' or '-'")
+    # The same from an override, which names the override instead of a line.
+    [problem] = records_of(write(), registry, [f"name={name}"])
+    assert problem.override == f"name={name}" and where(problem) == (None, None)
+
+
+@pytest.mark.parametrize("name", ["a.b", "_x", "-x", "v1.2", "x..y"])
+def test_names_with_dots_inside_are_still_fine(write, registry, name):
+    assert load_manifest(write(**r("name: tiny-cartpole", f"name: '{name}'")), registry=registry).manifest.name == name
 
 
 def test_several_problems_are_reported_at_once_in_manifest_order(write, registry):
@@ -199,11 +262,25 @@ def test_broken_interpolation_names_the_path(write, registry):
         "evaluate.params.episodes: cannot resolve interpolation ${dataset.params.chekpoints}: "
     )
     assert "chekpoints" in problem.split(": ", 2)[2]
+    # Positioned at the value holding the ${...} (its quote), line 20.
+    [record] = records_of(path, registry)
+    assert where(record) == pos(path, "'${") and record.line == 20
+
+
+def test_a_problem_with_an_interpolated_value_names_the_line_of_the_interpolation(write, registry):
+    path = write(**r("{episodes: 5}", "\n    episodes: '${name}'"))
+    [record] = records_of(path, registry)
+    assert record.path == "evaluate.params.episodes" and where(record) == (21, 15) == pos(path, "'${name}'")
+    # The file shows the interpolation, the message its value: it names both.
+    assert record.message.startswith("Input should be a valid integer")
+    assert "(got 'tiny-cartpole')" in record.message and record.message.endswith("(from ${name})")
 
 
 def test_missing_value_marker_is_reported(write, registry):
-    [problem] = problems_of(write(**r("{episodes: 5}", "\n    episodes: ???")), registry)
+    path = write(**r("{episodes: 5}", "\n    episodes: ???"))
+    [problem] = problems_of(path, registry)
     assert problem == "evaluate.params.episodes: missing value (???)"
+    assert where(records_of(path, registry)[0]) == pos(path, "???")
 
 
 def test_overrides_are_applied_and_typed(write, registry):
@@ -255,15 +332,40 @@ def test_overrides_feed_interpolations(write, registry):
 
 
 def test_bad_override_is_named(write, registry):
-    problems = problems_of(write(), registry, ["agent.params.lr", "seed=[1,"])
+    path = write()
+    problems = problems_of(path, registry, ["agent.params.lr", "seed=[1,"])
     assert problems[0].startswith("override 'agent.params.lr': expected KEY=VALUE")
     assert problems[1].startswith("override 'seed=[1,': cannot parse the value")
+    first = records_of(path, registry, ["agent.params.lr", "seed=[1,"])[0]
+    assert (first.file, first.line, first.path, first.override) == (str(path), None, "", "agent.params.lr")
+    assert first.format_text().startswith(f"{path}: override 'agent.params.lr': expected KEY=VALUE")
 
 
 def test_override_typo_is_an_unknown_field(write, registry):
     assert problems_of(write(), registry, ["agent.params.lrr=1e-3"]) == [
         "agent.params.lrr: unknown field (did you mean 'lr'?)"
     ]
+
+
+def test_a_problem_an_override_caused_names_the_override_instead_of_a_line(write, registry):
+    path = write(**r("{total_timesteps: 1000}", "{total_timesteps: 1000, lr: 0.1}"))
+    overrides = ["agent.params.lrr=1e-3", "agent.params.lr=-1", "agent.params={gamma: 2}", "seed=4"]
+    records = records_of(path, registry, overrides)
+    assert [(p.path, p.override, p.line, p.column) for p in records] == [
+        ("agent.params.lr", "agent.params.lr=-1", None, None),  # in the file too, but replaced
+        ("agent.params.gamma", "agent.params={gamma: 2}", None, None),  # a mapping merged in
+        ("agent.params.lrr", "agent.params.lrr=1e-3", None, None),
+    ]
+    assert records[0].format_text() == (
+        f"{path}: agent.params.lr: Input should be greater than 0 (got -1) (override agent.params.lr=-1)")
+    # The legacy lines stay position-free and label-free.
+    assert records[2].text == "agent.params.lrr: unknown field (did you mean 'lr'?)"
+    # A merged mapping sets only its own keys: a problem elsewhere in it keeps its line.
+    [problem] = records_of(path, registry, ["agent.params={lr: 0.01}", "agent.params.total_timesteps=x"])
+    assert problem.override == "agent.params.total_timesteps=x"
+    typo = write(**r("{total_timesteps: 1000}", "{total_timesteps: x}"), name="t.yaml")
+    [problem] = records_of(typo, registry, ["agent.params={lr: 0.01}"])
+    assert problem.override is None and where(problem) == pos(typo, "x}") == (17, 29)
 
 
 def test_missing_file(tmp_path, registry):
@@ -283,6 +385,9 @@ def test_yaml_syntax_error_names_file_and_line(write, registry):
     [problem] = problems_of(path, registry)
     assert problem.startswith(f"{path}: line 3")
     assert "YAML syntax error" in problem
+    [record] = records_of(path, registry)
+    assert (record.line, record.column, record.path) == (3, 5, "")
+    assert record.format_text().startswith(f"{path}:3:5: YAML syntax error: ")
 
 
 def test_duplicate_key_is_a_yaml_error(write, registry):
@@ -413,6 +518,17 @@ def test_a_section_the_agent_does_not_use_is_a_warning_not_a_problem(write, offl
         "world_model: agent 'offline' does not use world models (it requires: dataset); the section is ignored",
         "sampler: agent 'offline' does not use sampler (it requires: dataset); the section is ignored",
     )
+    # Structured too: severity warning, at the section's key.
+    assert [(w.severity, w.path, w.line, w.column) for w in resolved.warning_records] == [
+        ("warning", "world_model", 9, 1), ("warning", "sampler", 13, 1)]
+    assert resolved.warning_records[1].format_text() == f"{path}:13:1: warning: {resolved.warnings[1]}"
+    check = check_manifest(path, registry=offline_registry)
+    assert check.errors == [] and check.warnings == list(resolved.warning_records)
+    # Beside an error, the warnings are still reported (but are not among `problems`).
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, ["agent.params.total_timesteps=x"], registry=offline_registry)
+    assert [p.severity for p in err.value.records] == ["error", "warning", "warning"]
+    assert len(err.value.problems) == 1
     # Without those sections the same agent validates cleanly: they are optional.
     bare = write(VALID.replace("plugin: ppo_rnn", "plugin: offline")
                  .replace(WORLD_MODEL_SECTION, "").replace(SAMPLER_SECTION, ""), name="bare.yaml")

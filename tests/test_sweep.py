@@ -34,9 +34,46 @@ def test_a_problem_of_some_cells_names_them_and_a_shared_one_appears_once():
         f"sampler.params.member: {hint} (sweep cell sampler=dr,ratio=20)",
         f"sampler.params.member: {hint} (sweep cell sampler=dr,ratio=100)",
     ]
+    # Structured: each names its cell (id and sweep values) and the override that set the value.
+    first = e.value.records[0]
+    assert (first.cell_id, first.cell) == ("sampler=dr,ratio=20", {"sampler.plugin": "dr", "dataset.params.ratio": 20})
+    assert (first.override, first.line, first.file) == ("sampler.params.member=0", None, str(SWEEP))
+    assert first.format_text() == (f"{SWEEP}: sampler.params.member: {hint} (override sampler.params.member=0) "
+                                   "(sweep cell sampler=dr,ratio=20)")
     with pytest.raises(ManifestError) as e:
         load_sweep(SWEEP, ["evaluate.seedz=3"])
     assert e.value.problems == ["evaluate.seedz: unknown field (did you mean 'seeds'?)"]
+    assert e.value.records[0].cell_id is None  # shared by every cell: no cell to name
+
+
+def line_of(text: str, needle: str) -> tuple[int, int]:
+    at = text.index(needle)
+    return text.count("\n", 0, at) + 1, at - (text.rfind("\n", 0, at) + 1) + 1
+
+
+def test_a_bad_swept_value_is_positioned_in_the_sweep_section_and_names_its_cells(tmp_path):
+    text = SWEEP.read_text().replace("dataset.params.ratio: [20, 100]", "dataset.params.ratio: [20, 101]")
+    path = tmp_path / "sweep.yaml"
+    path.write_text(text)
+    with pytest.raises(ManifestError) as e:
+        load_sweep(path)
+    records = e.value.records
+    assert [p.cell_id for p in records] == ["sampler=wm,ratio=101", "sampler=dr,ratio=101"]
+    line, column = line_of(text, "101")  # on the sweep key's line, at the cell's value
+    assert line == line_of(text, "dataset.params.ratio:")[0]
+    for p in records:
+        assert (p.path, p.line, p.column, p.override) == ("dataset.params.ratio", line, column, None)
+        assert p.message == "Input should be less than or equal to 100 (got 101)"
+    assert records[1].format_text() == (f"{path}:{line}:{column}: dataset.params.ratio: Input should be less than "
+                                        "or equal to 100 (got 101) (sweep cell sampler=dr,ratio=101)")
+    assert e.value.problems[0] == ("dataset.params.ratio: Input should be less than or equal to 100 (got 101) "
+                                   "(sweep cell sampler=wm,ratio=101)")
+    # A key that cannot be swept is named at its key.
+    path.write_text(SWEEP.read_text() + "  name: [a, b]\n")
+    with pytest.raises(ManifestError) as e:
+        load_sweep(path)
+    [p] = e.value.records
+    assert (p.path, p.message, p.line, p.column) == ("sweep.name", "cannot be swept", text.count("\n") + 1, 3)
 
 
 def test_dry_run_lists_the_cells_and_runs_nothing(tmp_path, capsys):
