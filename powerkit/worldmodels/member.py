@@ -75,7 +75,7 @@ def predict_gathered(model: WorldModelMember, params: Any, member, obs, action):
 
 
 def example_batch(obs_shape: tuple[int, ...], action: ActionSpec, n: int = 2, obs_dtype=jnp.float32) -> Batch:
-    """A placeholder ``Batch`` of zeros: the shapes a member's ``init`` sees, for restoring
+    """A ``Batch`` of zeros with the shapes a member's ``init`` sees, for restoring
     saved params into their structure."""
     import numpy as np
 
