@@ -32,6 +32,7 @@ class BCAgent:
         import optax
 
         from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
+        from powerkit.agents.seeds import seed_programs
 
         p, data, env = self.params, inputs.dataset, inputs.env
         network = self._network(env)
@@ -76,22 +77,7 @@ class BCAgent:
 
         seeds = ctx.seeds
         keys = jax.random.split(ctx.key, seeds) if seeds > 1 else ctx.key
-        if seeds > 1 and ctx.vmap_seeds:
-            init_fn, chunk_fn = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(chunk))
-        elif seeds > 1:  # one seed after another through the single-seed program
-            one_init, one_chunk = jax.jit(init), jax.jit(chunk)
-
-            def stack(trees):
-                return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
-            def init_fn(keys):
-                return stack([one_init(k) for k in keys])
-
-            def chunk_fn(state):
-                outs = [one_chunk(jax.tree.map(lambda x: x[s], state)) for s in range(seeds)]
-                return stack([o[0] for o in outs]), stack([o[1] for o in outs])
-        else:
-            init_fn, chunk_fn = jax.jit(init), jax.jit(chunk)
+        init_fn, chunk_fn = seed_programs(init, chunk, seeds, ctx.vmap_seeds)
         state = init_fn(keys)
         progress = ctx.progress_callback("agent", chunks)
         history = []

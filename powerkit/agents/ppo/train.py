@@ -21,6 +21,7 @@ import optax
 from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
 from powerkit.agents.ppo.batch_env import BatchEnv, RolloutSummary
 from powerkit.agents.ppo.params import PPOParams
+from powerkit.agents.seeds import seed_programs
 from powerkit.errors import PowerkitError
 
 
@@ -305,22 +306,8 @@ def train_ppo(
     chunk = make_chunk(update, plan.updates_per_chunk)
     env_params = env.params
     keys = jax.random.split(key, seeds) if seeds > 1 else key
-    if seeds > 1 and vmap_seeds:
-        init, chunk = jax.vmap(init, (0, None)), jax.vmap(chunk, (0, None))
-    if seeds > 1 and not vmap_seeds:
-        one_chunk, one_init = jax.jit(chunk), jax.jit(init)
-
-        def stack(trees):
-            return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
-        def chunk(state, env_params):
-            outs = [one_chunk(jax.tree.map(lambda x: x[s], state), env_params) for s in range(seeds)]
-            return stack([o[0] for o in outs]), stack([o[1] for o in outs])
-
-        state = stack([one_init(k, env_params) for k in keys])
-    else:
-        chunk = jax.jit(chunk)
-        state = jax.jit(init)(keys, env_params)
+    init, chunk = seed_programs(init, chunk, seeds, vmap_seeds, shared_args=1)
+    state = init(keys, env_params)
     history = []
     for i in range(plan.num_chunks):
         state, metrics = chunk(state, env_params)
