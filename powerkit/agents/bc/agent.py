@@ -4,42 +4,40 @@ offline baseline, and the smallest example of an agent that needs no world model
 
 from __future__ import annotations
 
-import json
+import math
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from powerkit.agents.base import AgentInputs
 from powerkit.agents.bc.params import BCParams
+from powerkit.agents.checkpoint import init_actor_critic, load_agent, save_agent
+from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
+from powerkit.agents.ppo.networks import build_network
+from powerkit.agents.seeds import seed_programs
+from powerkit.errors import PowerkitError
 
 
 class BCAgent:
+    """An ``Agent``: the registered ``params.network`` fitted to the dataset's actions."""
+
     def __init__(self, params: BCParams, registry=None):
         self.params, self.registry = params, registry
 
-    def _network(self, env):
-        from powerkit.agents.ppo.networks import build_network
-
+    def network(self, env):
         return build_network(self.params, env, self.registry)
 
-    def _init(self, network, env, key):
-        import jax.numpy as jnp
-
-        return network.init(key, network.initial_hidden(1),
-                            (jnp.zeros((1, 1, *env.obs_shape)), jnp.zeros((1, 1), bool)))
-
-    def train(self, ctx, inputs):
-        import jax
-        import jax.numpy as jnp
-        import numpy as np
-        import optax
-
-        from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
-        from powerkit.agents.seeds import seed_programs
-
+    def train(self, ctx, inputs: AgentInputs) -> TrainedAgent:
         p, data, env = self.params, inputs.dataset, inputs.env
-        network = self._network(env)
+        network = self.network(env)
         policy = ActorCriticPolicy(network)
         n = len(data)
         batch_size = min(p.batch_size, n)
         n_batches = n // batch_size
+        # Observations are gathered by index from the frames, each stored once.
         frames, obs_index = jnp.asarray(data.frames), jnp.asarray(data.obs_index)
         actions = jnp.asarray(data.action)
         tx = optax.adam(p.lr)
@@ -64,21 +62,21 @@ class BCAgent:
             (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), batches)
             return (params, opt_state, key), losses.mean()
 
-        chunks = min(p.log_chunks, p.epochs)
-        per_chunk = -(-p.epochs // chunks)
+        # Equal chunks keep one compiled program; the epochs are rounded up to whole chunks.
+        per_chunk = math.ceil(p.epochs / min(p.log_chunks, p.epochs))
+        chunks = math.ceil(p.epochs / per_chunk)
 
         def init(key):
             k_net, k_run = jax.random.split(key)
-            params = self._init(network, env, k_net)
+            params = init_actor_critic(network, env.obs_shape, k_net)
             return params, tx.init(params), k_run
 
         def chunk(state):
             return jax.lax.scan(epoch, state, None, per_chunk)
 
         seeds = ctx.seeds
-        keys = jax.random.split(ctx.key, seeds) if seeds > 1 else ctx.key
         init_fn, chunk_fn = seed_programs(init, chunk, seeds, ctx.vmap_seeds)
-        state = init_fn(keys)
+        state = init_fn(jax.random.split(ctx.key, seeds) if seeds > 1 else ctx.key)
         progress = ctx.progress_callback("agent", chunks)
         history = []
         for i in range(chunks):
@@ -87,8 +85,6 @@ class BCAgent:
             summary = {"epochs": (i + 1) * per_chunk, "updates": (i + 1) * per_chunk * n_batches,
                        "loss/bc": float(np.mean(losses[..., -1])), "env_steps": 0}
             if not np.isfinite(summary["loss/bc"]):
-                from powerkit.errors import PowerkitError
-
                 raise PowerkitError(f"agent: behaviour-cloning loss became {summary['loss/bc']} after "
                                     f"{summary['epochs']} epochs; try a lower agent.params.lr")
             stop = ctx.agent_monitor is not None and ctx.agent_monitor(summary, state[0], policy)
@@ -98,25 +94,11 @@ class BCAgent:
                 break
         return TrainedAgent(policy, state[0], history, seeds)
 
-    def save(self, run_dir: Path, agent) -> None:
-        from powerkit.rundir import save_checkpoint, write_json
+    def save(self, run_dir: Path, agent: TrainedAgent) -> None:
+        save_agent(run_dir, agent)
 
-        save_checkpoint(run_dir / "agent.msgpack", agent.params)
-        write_json(run_dir / "agent.json", {"history": agent.history})
-
-    def load(self, run_dir: Path, ctx, inputs):
-        import jax
-
-        from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
-        from powerkit.rundir import load_checkpoint
-
-        network = self._network(inputs.env)
-        key = jax.random.PRNGKey(0)
-        target = (self._init(network, inputs.env, key) if ctx.seeds == 1
-                  else jax.vmap(lambda k: self._init(network, inputs.env, k))(jax.random.split(key, ctx.seeds)))
-        history = json.loads((run_dir / "agent.json").read_text())["history"]
-        return TrainedAgent(ActorCriticPolicy(network), load_checkpoint(run_dir / "agent.msgpack", target),
-                            history, ctx.seeds)
+    def load(self, run_dir: Path, ctx, inputs: AgentInputs) -> TrainedAgent:
+        return load_agent(run_dir, self.network(inputs.env), inputs.env.obs_shape, ctx.seeds)
 
 
 def make_bc_agent(params: BCParams, registry=None) -> BCAgent:

@@ -20,4 +20,4 @@ class BCParams(Params):
     activation: Literal["tanh", "relu"] = Field("tanh", description="Activation of the dense layers.")
     network: NetworkName = Field("mlp", description="A registered feed-forward `network` component.")
     normalize_obs: bool = Field(False, description="Scale bounded observation dimensions to [-1, 1].")
-    log_chunks: int = Field(5, ge=1, description="Epochs are run in this many jitted chunks; the host logs between them.")
+    log_chunks: int = Field(5, ge=1, description="Epochs are run in this many equal jitted chunks (the epochs rounded up to whole chunks); the host logs between them.")

@@ -3,18 +3,14 @@ registered with ``requires: real_env``, the same PPO online in the real env)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-
 from powerkit.agents.base import AgentInputs
+from powerkit.agents.checkpoint import load_agent, save_agent
 from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
 from powerkit.agents.ppo.networks import build_network
 from powerkit.agents.ppo.params import PPOParams
 from powerkit.agents.ppo.train import plan_ppo, train_ppo
-from powerkit.rundir import load_checkpoint, save_checkpoint, write_json
 
 
 class PPOAgent:
@@ -43,21 +39,10 @@ class PPOAgent:
                          vmap_seeds=ctx.vmap_seeds, on_chunk=on_chunk)
 
     def save(self, run_dir: Path, agent: TrainedAgent) -> None:
-        save_checkpoint(run_dir / "agent.msgpack", agent.params)
-        write_json(run_dir / "agent.json", {"env_steps": agent.env_steps, "history": agent.history})
+        save_agent(run_dir, agent)
 
     def load(self, run_dir: Path, ctx, inputs: AgentInputs) -> TrainedAgent:
-        network = self.network(inputs.env)
-        hidden = network.initial_hidden(1)
-
-        def init(key):
-            return network.init(key, hidden, (jnp.zeros((1, 1, *inputs.env.obs_shape)), jnp.zeros((1, 1), bool)))
-
-        key = jax.random.PRNGKey(0)
-        target = init(key) if ctx.seeds == 1 else jax.vmap(init)(jax.random.split(key, ctx.seeds))
-        history = json.loads((run_dir / "agent.json").read_text())["history"]
-        return TrainedAgent(ActorCriticPolicy(network), load_checkpoint(run_dir / "agent.msgpack", target),
-                            history, ctx.seeds)
+        return load_agent(run_dir, self.network(inputs.env), inputs.env.obs_shape, ctx.seeds)
 
 
 def make_ppo_agent(params: PPOParams, registry=None) -> PPOAgent:
