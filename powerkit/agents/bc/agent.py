@@ -5,30 +5,24 @@ offline baseline, and the smallest example of an agent that needs no world model
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
+from powerkit.agents.actor_critic import ActorCriticAgent, init_actor_critic
 from powerkit.agents.base import AgentInputs
 from powerkit.agents.bc.params import BCParams
-from powerkit.agents.checkpoint import init_actor_critic, load_agent, save_agent
 from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
-from powerkit.agents.ppo.networks import build_network
 from powerkit.agents.seeds import seed_programs
 from powerkit.errors import PowerkitError
 
 
-class BCAgent:
+class BCAgent(ActorCriticAgent):
     """An ``Agent``: the registered ``params.network`` fitted to the dataset's actions."""
 
-    def __init__(self, params: BCParams, registry=None):
-        self.params, self.registry = params, registry
-
-    def network(self, env):
-        return build_network(self.params, env, self.registry)
+    params: BCParams
 
     def train(self, ctx, inputs: AgentInputs) -> TrainedAgent:
         p, data, env = self.params, inputs.dataset, inputs.env
@@ -93,12 +87,6 @@ class BCAgent:
             if stop:
                 break
         return TrainedAgent(policy, state[0], history, seeds)
-
-    def save(self, run_dir: Path, agent: TrainedAgent) -> None:
-        save_agent(run_dir, agent)
-
-    def load(self, run_dir: Path, ctx, inputs: AgentInputs) -> TrainedAgent:
-        return load_agent(run_dir, self.network(inputs.env), inputs.env.obs_shape, ctx.seeds)
 
 
 def make_bc_agent(params: BCParams, registry=None) -> BCAgent:

@@ -1,5 +1,6 @@
-"""Saving and restoring an actor-critic agent: ``agent.msgpack`` (params) plus ``agent.json``
-(history). Shared by the agents whose policy is an ``ActorCriticPolicy`` (PPO, bc)."""
+"""What the agents whose policy is an ``ActorCriticPolicy`` (PPO, bc) share: building their
+registered network, and saving and restoring it as ``agent.msgpack`` (params) plus
+``agent.json`` (history). Each subclass of ``ActorCriticAgent`` writes only ``train``."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
+from powerkit.agents.ppo.networks import build_network
 from powerkit.rundir import load_checkpoint, save_checkpoint, write_json
 
 
@@ -31,3 +33,19 @@ def load_agent(run_dir: Path, network, obs_shape: tuple[int, ...], seeds: int) -
               jax.vmap(lambda k: init_actor_critic(network, obs_shape, k))(jax.random.split(key, seeds)))
     history = json.loads((run_dir / "agent.json").read_text())["history"]
     return TrainedAgent(ActorCriticPolicy(network), load_checkpoint(run_dir / "agent.msgpack", target), history, seeds)
+
+
+class ActorCriticAgent:
+    """An ``Agent`` over ``build_network(params, env)``; subclasses implement ``train``."""
+
+    def __init__(self, params, registry=None):
+        self.params, self.registry = params, registry
+
+    def network(self, env):
+        return build_network(self.params, env, self.registry)
+
+    def save(self, run_dir: Path, agent: TrainedAgent) -> None:
+        save_agent(run_dir, agent)
+
+    def load(self, run_dir: Path, ctx, inputs) -> TrainedAgent:
+        return load_agent(run_dir, self.network(inputs.env), inputs.env.obs_shape, ctx.seeds)
