@@ -208,18 +208,29 @@ def assert_episodes_consistent(data: Transitions) -> None:
     assert per_episode.max() <= 1
     last_of_episode = np.r_[episode[1:] != episode[:-1], True]
     assert not (ends & ~last_of_episode).any()  # an end is its episode's last row
-    assert ends[-1]  # the collection's last row is cut: a timeout
+
+
+def assert_whole_episodes(data: Transitions) -> None:
+    """Every episode is complete: exactly one end (termination or time limit) and it is the
+    episode's last row, and every episode starts at one of the dataset's start states."""
+    assert_episodes_consistent(data)
+    order = np.argsort(data.obs_index, kind="stable")
+    episode = data.episode_id[order]
+    ends = (data.terminated | data.timeout)[order]
+    np.testing.assert_array_equal(np.bincount(episode - episode.min(), weights=ends), 1)
+    first_of_episode = np.r_[True, episode[1:] != episode[:-1]]
+    np.testing.assert_array_equal(np.sort(data.obs_index[order][first_of_episode]), np.sort(data.start_index))
 
 
 def test_collected_data_stores_each_observation_once_with_consistent_episodes(random_cartpole_data):
-    """Random-policy CartPole collected and stored as curation does (conftest's
-    ``curated_transitions``): 64 envs × 320 steps, many episodes ending by the rule."""
+    """Random-policy CartPole collected and stored as curation does (``collect_episodes``,
+    ``episodes_to_transitions``): whole episodes until 20k rows, each ending by the rule."""
     data = random_cartpole_data
     assert_each_observation_stored_once(data)
-    assert_episodes_consistent(data)
-    # Random play ends episodes by the rule; the cuts are the ends of the 64 envs' windows (where
-    # an episode did not end there by the rule on the window's last step).
-    assert data.terminated.sum() > 100 and 0 < data.timeout.sum() <= 64
+    assert_whole_episodes(data)
+    # Random play ends every episode by the rule long before the 500-step limit; none is cut.
+    assert data.terminated.sum() > 100 and data.timeout.sum() == 0
+    assert 20_000 <= len(data) < 20_000 + 500  # the episode crossing the quota is kept whole
     assert len(data.frames) < 1.1 * len(data)  # not the 2x of obs and next_obs stored apart
     # The views equal the rows as collected: s' of a linked row is the next row's s.
     obs, next_obs = data.obs, data.next_obs

@@ -1,13 +1,18 @@
 """`dataset: curated` — paper §4.1: train PPO in the real env, keep checkpoints from the
-random initial policy to convergence, and collect episodes from each checkpoint until the
-requested number of transitions; shuffle at transition level."""
+random initial policy to convergence, and collect whole episodes from each checkpoint
+until its share of the requested transitions; shuffle at transition level.
+
+Every recorded episode is complete: an env runs to its episode's own end (a termination)
+or its time limit (a timeout), and the episode an env is still in when the checkpoint's
+share is reached is dropped, not cut. So late-episode states of good policies are in the
+data (a window of the first steps from reset would hold only early states).
+"""
 
 from __future__ import annotations
 
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from powerkit.agents.policy import ActorCriticPolicy, Policy
@@ -16,19 +21,34 @@ from powerkit.agents.ppo.networks import build_network
 from powerkit.agents.ppo.train import make_ppo, train_ppo
 from powerkit.data.params import CuratedDatasetParams
 from powerkit.data.transitions import Transitions, frames_once
+from powerkit.errors import PowerkitError
 from powerkit.evaluate.episodes import real_env_episodes
 
 COLLECT_ENVS = 64
 BEHAVIOR_EVAL_EPISODES = 32
+ROW_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
 
 def collect(real_env, policy: Policy, params, key, num_envs: int, num_steps: int) -> dict[str, jax.Array]:
-    """``num_steps`` steps of ``num_envs`` envs under a stochastic behaviour policy, ``[T, N]``."""
-    k_reset, k_run = jax.random.split(key)
-    obs, state = jax.vmap(real_env.reset)(jax.random.split(k_reset, num_envs))
+    """``num_steps`` steps of ``num_envs`` envs from reset under a stochastic behaviour
+    policy, ``[T, N]`` (one window: episodes may be unfinished at its end)."""
+    start = start_collection(real_env, policy, key, num_envs)
+    return collect_more(real_env, policy, params, start, jax.random.fold_in(key, 1), num_steps)[1]
+
+
+def start_collection(real_env, policy: Policy, key, num_envs: int):
+    """The collecting envs just reset: ``(obs, env_state, policy_carry)``."""
+    obs, state = jax.vmap(real_env.reset)(jax.random.split(key, num_envs))
+    return obs, state, policy.initial_carry(num_envs)
+
+
+def collect_more(real_env, policy: Policy, params, start, key, num_steps: int):
+    """``num_steps`` more steps from ``start`` (auto-resetting): ``(carry, rows [T, N])``,
+    ``next_obs`` the pre-reset observation where an episode ended."""
+    num_envs = start[0].shape[0]
 
     def step(c, key):
-        obs, state, carry, is_start = c
+        obs, state, carry = c
         k_act, k_env = jax.random.split(key)
         action, carry = policy.act(params, carry, obs, k_act, False)
         action = real_env.action_spec.to_env(action)
@@ -36,28 +56,84 @@ def collect(real_env, policy: Policy, params, key, num_envs: int, num_steps: int
             jax.random.split(k_env, num_envs), state, action
         )
         row = {"obs": obs, "action": action, "reward": reward, "next_obs": info["final_observation"],
-               "terminated": terminated, "truncated": truncated, "is_start": is_start}
-        return (next_obs, state, carry, terminated | truncated), row
+               "terminated": terminated, "truncated": truncated}
+        return (next_obs, state, carry), row
 
-    init = (obs, state, policy.initial_carry(num_envs), jnp.ones(num_envs, bool))
-    _, rows = jax.lax.scan(step, init, jax.random.split(k_run, num_steps))
-    return rows
+    return jax.lax.scan(step, start, jax.random.split(key, num_steps))
 
 
-def env_major(rows: dict[str, np.ndarray], first_episode: int = 0) -> dict[str, np.ndarray]:
-    """Time-major ``[T, N]`` rows → one env's window after another, with ``episode_id`` (a new
-    id after every end, counting from ``first_episode``) and ``links`` (row r's s' is row
-    r+1's s: same env, the episode goes on)."""
-    flat = {k: np.swapaxes(v, 0, 1).reshape(-1, *v.shape[2:]) for k, v in rows.items()}
-    num_steps, num_envs = rows["obs"].shape[:2]
-    ended = (flat["terminated"] | flat["truncated"]).reshape(num_envs, num_steps)
-    # An episode starts a row after an end; each env's window starts one too.
-    starts = np.concatenate([np.ones((num_envs, 1), bool), ended[:, :-1]], axis=1)
-    flat["episode_id"] = first_episode + np.cumsum(starts.ravel()) - 1
-    window_end = np.zeros((num_envs, num_steps), bool)
-    window_end[:, -1] = True
-    flat["links"] = ~(ended | window_end).ravel()
-    return flat
+def complete_episodes(rows: dict[str, np.ndarray]) -> list[tuple[int, int, int]]:
+    """The finished episodes of ``[T, N]`` rows from reset, as ``(end_t, env, start_t)``, in
+    the order they finished (ties by env index)."""
+    ended = rows["terminated"] | rows["truncated"]
+    episodes = []
+    for n in range(ended.shape[1]):
+        ends = np.flatnonzero(ended[:, n])
+        starts = np.concatenate([[0], ends[:-1] + 1])
+        episodes += [(int(e), n, int(s)) for s, e in zip(starts, ends)]
+    return sorted(episodes)
+
+
+def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs: int = COLLECT_ENVS,
+                     collect_fn=None, max_rounds: int = 1000) -> dict[str, np.ndarray]:
+    """Whole episodes, in the order they finish, until they hold at least ``quota`` rows.
+
+    The envs run in rounds of ``ceil(quota / num_envs)`` steps until enough episodes have
+    finished; the episode that crosses the quota is kept whole, the unfinished ones are
+    dropped. Rows come episode after episode (``links[r]``: row r+1 continues row r's
+    episode), with ``episode`` (0, 1, ... in finishing order) and ``is_start``."""
+    round_steps = max(1, math.ceil(quota / num_envs))
+    if collect_fn is None:
+        collect_fn = jax.jit(lambda p, c, k: collect_more(real_env, policy, p, c, k, round_steps))
+    carry, parts = start_collection(real_env, policy, key, num_envs), []
+    for r in range(max_rounds):
+        carry, rows = collect_fn(params, carry, jax.random.fold_in(key, r + 1))
+        parts.append(jax.device_get(rows))
+        rows = {k: np.concatenate([p[k] for p in parts]) for k in ROW_FIELDS}
+        episodes = complete_episodes(rows)
+        lengths = np.cumsum([e - s + 1 for e, _, s in episodes])
+        if len(lengths) and lengths[-1] >= quota:
+            keep = episodes[: int(np.searchsorted(lengths, quota)) + 1]
+            return _episode_rows(rows, keep)
+    raise PowerkitError(f"dataset: {max_rounds} rounds of {round_steps} steps finished fewer than {quota} "
+                        f"transitions of whole episodes on {real_env.env_id}; does the env have a time limit?")
+
+
+def _episode_rows(rows: dict[str, np.ndarray], episodes: list[tuple[int, int, int]]) -> dict[str, np.ndarray]:
+    out = {k: np.concatenate([rows[k][s:e + 1, n] for e, n, s in episodes]) for k in ROW_FIELDS}
+    lengths = np.asarray([e - s + 1 for e, _, s in episodes])
+    out["episode"] = np.repeat(np.arange(len(episodes)), lengths)
+    ends = np.cumsum(lengths) - 1
+    out["is_start"] = np.zeros(len(out["obs"]), bool)
+    out["is_start"][ends - lengths + 1] = True
+    out["links"] = np.ones(len(out["obs"]), bool)
+    out["links"][ends] = False
+    return out
+
+
+def episodes_to_transitions(parts: list[dict[str, np.ndarray]], action_spec, shuffle_key, **meta) -> Transitions:
+    """Collected parts (``collect_episodes``' rows, one part per behaviour policy) as one
+    shuffled dataset: every observation once, episode ids unique across parts."""
+    first_id, ids = 0, []
+    for p in parts:
+        ids.append(p["episode"] + first_id)
+        first_id += int(p["episode"][-1]) + 1
+    data = {k: np.concatenate([p[k] for p in parts]) for k in (*ROW_FIELDS, "links", "is_start")}
+    frames, obs_index, next_index = frames_once(data["obs"].astype(np.float32),
+                                                data["next_obs"].astype(np.float32), data["links"])
+    perm = np.asarray(jax.random.permutation(shuffle_key, len(data["obs"])))
+    return Transitions(
+        frames=frames,
+        obs_index=obs_index[perm],
+        next_index=next_index[perm],
+        action=action_spec.storage(data["action"][perm]),
+        reward=data["reward"][perm].astype(np.float32),
+        terminated=data["terminated"][perm].astype(bool),
+        timeout=data["truncated"][perm].astype(bool),
+        episode_id=np.concatenate(ids)[perm].astype(np.int64),
+        start_index=obs_index[data["is_start"]],
+        **meta,
+    )
 
 
 def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
@@ -83,43 +159,18 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
         train_ppo(cfg, batch_env, k_ppo, network=network, on_chunk=keep)
     checkpoints = checkpoints[: params.checkpoints]
 
-    per_checkpoint = math.ceil(params.transitions / len(checkpoints))
-    num_steps = math.ceil(per_checkpoint / COLLECT_ENVS)
-    collect_fn = jax.jit(lambda p, k: collect(env, policy, p, k, COLLECT_ENVS, num_steps))
+    quota = math.ceil(params.transitions / len(checkpoints))
+    round_steps = max(1, math.ceil(quota / COLLECT_ENVS))
+    collect_fn = jax.jit(lambda p, c, k: collect_more(env, policy, p, c, k, round_steps))
     eval_fn = jax.jit(lambda p, k: real_env_episodes(env, policy, p, k, BEHAVIOR_EVAL_EPISODES, False)[0])
-
-    parts, behavior_returns, episodes = [], [], 0
+    parts, behavior_returns = [], []
     for i, p in enumerate(checkpoints):
-        rows = jax.device_get(collect_fn(p, jax.random.fold_in(k_collect, i)))
-        # One env's window after another, cut to this checkpoint's share.
-        flat = {k: v[:per_checkpoint] for k, v in env_major(rows, episodes).items()}
-        flat["links"][-1] = False  # the next part is another checkpoint's
-        episodes = int(flat["episode_id"][-1]) + 1
-        parts.append(flat)
+        parts.append(collect_episodes(env, policy, p, jax.random.fold_in(k_collect, i), quota,
+                                      collect_fn=collect_fn))
         behavior_returns.append(float(np.mean(eval_fn(p, jax.random.fold_in(k_eval, i)))))
-
-    data = {k: np.concatenate([p[k] for p in parts])[: params.transitions] for k in parts[0]}
-    # Where a window or a share was cut the episode goes on unrecorded: a timeout, unlinked.
-    links = data["links"]
-    links[-1] = False
-    cut = ~(data["terminated"] | data["truncated"] | links)
-    frames, obs_index, next_index = frames_once(data["obs"].astype(np.float32),
-                                                data["next_obs"].astype(np.float32), links)
-    perm = np.asarray(jax.random.permutation(k_shuffle, len(data["obs"])))
-    dataset = Transitions(
-        frames=frames,
-        obs_index=obs_index[perm],
-        next_index=next_index[perm],
-        action=env.action_spec.storage(data["action"][perm]),
-        reward=data["reward"][perm].astype(np.float32),
-        terminated=data["terminated"][perm].astype(bool),
-        timeout=(data["truncated"] | cut)[perm].astype(bool),
-        episode_id=data["episode_id"][perm].astype(np.int64),
-        start_index=obs_index[data["is_start"]],
-        env_id=env.env_id,
-        source=f"curated: {len(checkpoints)} PPO checkpoints on {env.env_id}",
-        behavior_returns=behavior_returns,
-    )
+    dataset = episodes_to_transitions(
+        parts, env.action_spec, k_shuffle, env_id=env.env_id, behavior_returns=behavior_returns,
+        source=f"curated: whole episodes of {len(checkpoints)} PPO checkpoints on {env.env_id}")
     if params.save_to:
         dataset.save(params.save_to)
     return dataset

@@ -22,9 +22,12 @@ class DatasetParams(Params):
 
 
 class CuratedDatasetParams(DatasetParams):
-    """Paper §4.1: PPO in the real env, checkpoints from random to converged, episodes from each."""
+    """Paper §4.1: PPO in the real env, checkpoints from random to converged, whole episodes
+    from each (every recorded episode runs to its termination or time limit)."""
 
-    transitions: int = Field(100_000, ge=100, description="Transitions to collect in total.")
+    transitions: int = Field(
+        100_000, ge=100, description="Transitions to collect: each checkpoint's equal share is filled with "
+        "whole episodes, the one crossing the share kept whole, so the dataset holds slightly more.")
     checkpoints: int = Field(
         10, ge=1, description="Behaviour policies: the random init plus checkpoints along training."
     )
