@@ -1,6 +1,10 @@
 """Continuous actions end to end, on experiments/tiny/pendulum.yaml: a Gaussian PPO that
 learns Pendulum's swing-up in the real env (curation), float actions in the dataset, the
-world models fed scaled actions, and the agent evaluated zero-shot."""
+world models fed scaled actions, and the agent evaluated zero-shot.
+
+The manifest's agent run (16k steps) is too short to learn anything (measured: -1218 against
+a random policy's -1175), so these tests give the agent 64k steps: it then learns in the
+world models (the agent stage takes a few seconds longer)."""
 
 import json
 from pathlib import Path
@@ -14,11 +18,12 @@ from powerkit.manifest import load_manifest
 from powerkit.pipeline import run_pipeline
 
 TINY = Path(__file__).parents[1] / "experiments" / "tiny" / "pendulum.yaml"
+AGENT_STEPS = ["agent.params.total_timesteps=65536"]
 
 
 @pytest.fixture(scope="module")
 def pendulum_run(tmp_path_factory, stage_cache) -> Path:
-    return run_pipeline(load_manifest(TINY), out=tmp_path_factory.mktemp("runs") / "pendulum",
+    return run_pipeline(load_manifest(TINY, AGENT_STEPS), out=tmp_path_factory.mktemp("runs") / "pendulum",
                         show_progress=False, cache=stage_cache)
 
 
@@ -41,12 +46,22 @@ def test_dataset_keeps_continuous_actions_inside_the_box(pendulum_run):
     assert not data.terminated.any() and data.timeout.any()
 
 
-def test_continuous_pipeline_reports_finite_returns(pendulum_run):
+def test_agent_trained_in_the_world_models_beats_random_pendulum_play(pendulum_run):
+    """Guards that the Gaussian agent learns in the world models and transfers: a random
+    policy scores about -1200 (the eval's own random reference: -1175 at seed 0), so -800
+    is out of its reach. Measured with 64k agent steps: -320 (seeds 1, 2: -504, -482;
+    random -1295, -1422); with the manifest's 16k steps: -1218, which fails."""
     r = json.loads((pendulum_run / "results.json").read_text())
     assert r["env"] == "Pendulum-v1" and r["eval"]["episodes"] == 10
-    assert np.isfinite(r["eval"]["return_mean"]) and -1700 < r["eval"]["return_mean"] <= 0
-    assert np.isfinite(r["world_models"]["val_loss_mean"])
-    assert len(r["agent"]["curve"]["real_return"]) == 2
+    ev = r["eval"]
+    assert np.isfinite(ev["return_mean"]) and ev["return_mean"] <= 0
+    assert ev["random_return_mean"] < -1000, ev["random_return_mean"]
+    assert ev["return_mean"] > -800 and ev["return_mean"] > ev["random_return_mean"] + 400, ev["return_mean"]
+    # It learned inside the models: the in-model return rose over training (measured +210..+370).
+    curve = r["agent"]["curve"]
+    assert len(curve["real_return"]) == 2
+    assert curve["in_model_return"][-1] > curve["in_model_return"][0] + 100, curve
+    assert np.isfinite(r["world_models"]["val_mse_mean"])
 
 
 def test_ratio_is_not_part_of_the_dataset_key_but_of_the_ensemble_key():

@@ -78,6 +78,63 @@ def test_holdout_rollout_returns_are_each_members_own_episode_returns():
                                                 None, jax.random.PRNGKey(m), 3, True)
         np.testing.assert_allclose(episode_returns, expected)
         np.testing.assert_allclose(lengths, expected)
-    stop = EarlyStopping(EarlyStoppingSpec(watch="holdout_lcb"))
-    stop.observe(1, returns)
-    assert stop.curve[0]["mean"] == 10.5 and stop.curve[0]["std"] == 9.5
+
+
+class PushPolicy:
+    """A ``Policy`` whose params are the action: 0 (stay) or 1 (push), every step."""
+
+    def initial_carry(self, n):
+        import jax.numpy as jnp
+
+        return jnp.zeros((n, 0))
+
+    def act(self, params, carry, obs, key, deterministic):
+        import jax.numpy as jnp
+
+        return jnp.full(obs.shape[0], params, jnp.int32), carry
+
+
+def test_holdout_monitor_selects_the_checkpoint_the_members_agree_is_best(tmp_path):
+    """HoldoutMonitor picks the checkpoint with the best lcb, stops by patience, saves what it evaluated."""
+    # Two hold-out members in which pushing moves the cart 0.5 or 0.25 per step (over 2.4 after 5 or 10
+    # steps), staying keeps it up to the 20-step limit. Checkpoints alternate push, stay, push, push: the
+    # monitor's lcb (mean - population std) picks the "stay" one, patience 2 stops after the second push
+    # after it, and the selected step's saved params are the ones it was evaluated with.
+    from dataclasses import dataclass
+    from types import SimpleNamespace
+
+    import jax
+    import jax.numpy as jnp
+
+    from powerkit.envs.spaces import ActionSpec
+    from powerkit.envs.termination import cartpole_terminated
+    from powerkit.evaluate.monitors import HoldoutMonitor
+    from powerkit.rundir import load_checkpoint
+    from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
+
+    @dataclass(frozen=True)
+    class PushMember:
+        obs_shape: tuple = (4,)
+        action: ActionSpec = None
+
+        def apply(self, params, obs, action):
+            return obs.at[0].add(params["push"] * action), jnp.ones(()), {}
+
+    members = WorldModelEnvParams({"push": jnp.array([0.5, 0.25])}, jnp.zeros((1, 4)))
+    member = PushMember(action=ActionSpec(discrete=True, size=2))
+    env = WorldModelEnv(member, members, cartpole_terminated, 20, None, None)
+    logged = []
+    monitor = HoldoutMonitor(env, EarlyStoppingSpec(watch="holdout_lcb", patience=2, episodes=2), tmp_path,
+                             SimpleNamespace(log=lambda *row: logged.append(row)), jax.random.PRNGKey(0))
+    stops = [monitor({"env_steps": step}, jnp.int32(action), PushPolicy())
+             for step, action in [(100, 1), (200, 0), (300, 1), (400, 1)]]
+    assert stops == [False, False, False, True]
+    curve = monitor.stopping.curve
+    assert [c["member_returns"] for c in curve] == [[5.0, 10.0], [20.0, 20.0], [5.0, 10.0], [5.0, 10.0]]
+    assert curve[0]["holdout_lcb"] == 7.5 - 2.5  # population std of [5, 10]: 2.5 (the sample std is 3.54)
+    result = monitor.result()
+    assert result["selected_step"] == 200 and result["members"] == 2
+    assert "stopped after 2 intervals" in result["reason"]
+    assert int(load_checkpoint(tmp_path / "checkpoints" / "agent-200.msgpack", jnp.int32(7))) == 0
+    assert int(load_checkpoint(tmp_path / "checkpoints" / "agent-300.msgpack", jnp.int32(7))) == 1
+    assert [row[:2] for row in logged] == [("holdout", 100), ("holdout", 200), ("holdout", 300), ("holdout", 400)]

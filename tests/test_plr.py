@@ -204,13 +204,64 @@ def test_sample_replay_frequencies_match_replay_weights():
     np.testing.assert_allclose(freq, np.asarray(replay_weights(state, P_REPLAY)), atol=0.01)
 
 
-def test_sample_always_replays_once_every_level_is_seen():
-    # As in PLR with a finite level set: replay_prob only matters while unseen levels remain.
+def test_replay_when_all_seen_always_replays_once_every_level_is_seen():
+    """replay_when_all_seen: once all are seen every draw replays, even at replay_prob 0."""
+    # replay_when_all_seen (the finite-set PLR rule): replay_prob 0 still replays every draw once all are
+    # seen, so the draws follow the replay weights, not the uniform new-level draw.
+    params = PLRParams(replay_prob=0.0, minimum_fill_ratio=1.0, replay_when_all_seen=True)
+    state = state_of(SCORES4, ALL4, [2, 9, 5, 10], 10)
+    assert bool(should_replay(state, params, jnp.float32(0.99)))
+    levels, _ = batched_sample(params)(state, KEYS)
+    freq = np.bincount(np.asarray(levels), minlength=4) / N_KEYS
+    # ρ = 0.1: 0.9 * [4, 12, 6, 3] / 25 + 0.1 * [8, 1, 5, 0] / 14
+    expected = 0.9 * np.array([4, 12, 6, 3]) / 25 + 0.1 * np.array([8, 1, 5, 0]) / 14
+    np.testing.assert_allclose(freq, expected, atol=0.01)
+    # ...while some member is unseen, replay_prob 0 never replays: only unseen members are drawn.
+    half = state_of(SCORES4, [True, False, True, False], [1, 0, 2, 0], 2)
+    params_half = PLRParams(replay_prob=0.0, minimum_fill_ratio=0.5, replay_when_all_seen=True)
+    assert not bool(should_replay(half, params_half, jnp.float32(0.0)))
+    levels, _ = batched_sample(params_half)(half, KEYS)
+    assert set(np.unique(np.asarray(levels))) == {1, 3}
+
+
+def test_by_default_replay_prob_zero_draws_uniformly_once_every_level_is_seen():
+    """By default (JaxUED's rule) a draw that does not replay is uniform, even with every member seen."""
+    # JaxUED's rule (the default): with every member seen, an episode that does not replay draws a
+    # uniformly random member; replay_prob 0 therefore never follows the scores.
     params = PLRParams(replay_prob=0.0, minimum_fill_ratio=1.0)
+    assert not params.replay_when_all_seen
+    state = state_of(SCORES4, ALL4, [2, 9, 5, 10], 10)
+    assert not bool(should_replay(state, params, jnp.float32(0.0)))
+    levels, _ = batched_sample(params)(state, KEYS)
+    np.testing.assert_allclose(np.bincount(np.asarray(levels), minlength=4) / N_KEYS, 0.25, atol=0.01)
+
+
+# Top-k with k = 1 and no staleness: a replay always draws the top-scored member (level 1).
+@pytest.mark.parametrize("replay_prob", [0.0, 0.3, 0.7, 1.0])
+def test_replay_prob_sets_the_share_of_draws_of_the_top_member(replay_prob):
+    """replay_prob sets the top member's share of draws: p + (1 - p) / M once all are seen."""
+    # Once all are seen, a draw replays (the top member) with probability replay_prob, else is uniform:
+    # the top member's share is p + (1 - p) / 4 and the others share the rest.
+    params = PLRParams(prioritization="topk", k=1, staleness_coef=0.0, replay_prob=replay_prob)
     state = state_of(SCORES4, ALL4, [2, 9, 5, 10], 10)
     levels, _ = batched_sample(params)(state, KEYS)
-    np.testing.assert_allclose(np.bincount(np.asarray(levels), minlength=4) / N_KEYS,
-                               np.asarray(replay_weights(state, params)), atol=0.01)
+    freq = np.bincount(np.asarray(levels), minlength=4) / N_KEYS
+    uniform = (1 - replay_prob) / 4
+    np.testing.assert_allclose(freq, [uniform, replay_prob + uniform, uniform, uniform], atol=0.012)
+
+
+def test_plr_defaults_follow_jaxued():
+    """The defaults: JaxUED's temperature 1 and replay probability 0.5, replay from a full buffer."""
+    params = PLRParams()
+    assert (params.temperature, params.replay_prob, params.replay_when_all_seen) == (1.0, 0.5, False)
+    assert (params.staleness_coef, params.prioritization, params.minimum_fill_ratio) == (0.1, "rank", 1.0)
+    # All seen, default params: half the draws replay, half are uniform. Level 1 (rank 1):
+    # 0.5 * (0.9 * 12/25 + 0.1 * 1/14) + 0.5 / 4 = 0.5 * 0.43914286 + 0.125 = 0.34457143
+    state = state_of(SCORES4, ALL4, [2, 9, 5, 10], 10)
+    levels, _ = batched_sample(params)(state, KEYS)
+    freq = np.bincount(np.asarray(levels), minlength=4) / N_KEYS
+    replay = 0.9 * np.array([4, 12, 6, 3]) / 25 + 0.1 * np.array([8, 1, 5, 0]) / 14
+    np.testing.assert_allclose(freq, 0.5 * replay + 0.125, atol=0.012)
 
 
 def test_sample_advances_clock_and_stamps_last_sampled():
@@ -282,3 +333,17 @@ def test_sequence_visits_every_member_before_replaying():
     # Marginal: 0.7 * [2, 3, 6] / 11 + 0.3 / 3 = [0.22727, 0.29091, 0.48182]
     freq = np.bincount(levels[:, 3], minlength=3) / runs
     np.testing.assert_allclose(freq, [0.7 * 2 / 11 + 0.1, 0.7 * 3 / 11 + 0.1, 0.7 * 6 / 11 + 0.1], atol=0.04)
+
+
+@pytest.mark.parametrize("seen", [[True, True, True, True], [True, False, True, False]])
+def test_weights_are_the_distribution_the_draws_follow(seen):
+    """``weights`` (logged as sampler/weights_last) is the mix the next draw is made from,
+    replay and new-level draws together, not the replay weights alone."""
+    params = PLRParams(replay_prob=0.5, minimum_fill_ratio=0.5)
+    state = state_of(SCORES4, seen, [2, 9, 5, 10], 10)
+    levels, _ = batched_sample(params)(state, KEYS)
+    freq = np.bincount(np.asarray(levels), minlength=4) / N_KEYS
+    weights = np.asarray(make_plr(params).weights(state))
+    np.testing.assert_allclose(weights.sum(), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(freq, weights, atol=0.012)
+    assert not np.allclose(weights, np.asarray(replay_weights(state, params)), atol=0.05)

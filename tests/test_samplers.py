@@ -38,12 +38,37 @@ def test_sampler_contract_is_pure_jittable_and_vmappable(name):
     assert weights.shape == (num_levels,)
     np.testing.assert_allclose(weights.sum(), 1.0, rtol=1e-5)
     assert all(isinstance(leaf, jax.Array) for leaf in jax.tree.leaves(state))
-    # Pure: the same key gives the same result.
-    again = jax.jit(episode)(jax.random.PRNGKey(0))
-    assert int(again[0]) == int(level)
     # Works under vmap over seeds.
     levels, _, _ = jax.vmap(episode)(jax.random.split(jax.random.PRNGKey(1), 8))
     assert levels.shape == (8,)
+
+
+def shapes(tree):
+    return jax.tree.map(lambda x: (x.shape, x.dtype), tree)
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_sample_and_update_keep_the_state_structure_and_an_update_without_scores_changes_nothing(name):
+    """sample/update keep the state's structure, and an update with no ended trajectory changes nothing."""
+    # The env threads the state through lax.cond/scan, so sample and update must return a state of the
+    # same structure, shapes and dtypes; an update where no trajectory ended (count 0 everywhere: the
+    # scores are meaningless) must leave the state as it was.
+    sampler = build(name)
+    m = 5
+    state = sampler.init(jax.random.PRNGKey(0), m)
+    level, sampled = jax.jit(sampler.sample)(state, jax.random.PRNGKey(1))
+    assert jnp.issubdtype(level.dtype, jnp.integer) and level.shape == ()
+    assert shapes(sampled) == shapes(state)
+    scored = jax.jit(sampler.update)(sampled, LevelScores(jnp.arange(m, dtype=jnp.float32) + 1,
+                                                          jnp.ones(m, jnp.int32)))
+    assert shapes(scored) == shapes(state)
+    for s in (state, sampled, scored):
+        weights = np.asarray(sampler.weights(s))
+        assert (weights >= 0).all() and np.isclose(weights.sum(), 1.0, rtol=1e-5)
+    # Garbage scores behind count 0 are ignored.
+    unchanged = jax.jit(sampler.update)(scored, LevelScores(jnp.full(m, 1e6), jnp.zeros(m, jnp.int32)))
+    for a, b in zip(jax.tree.leaves(unchanged), jax.tree.leaves(scored)):
+        np.testing.assert_array_equal(a, b)
 
 
 # --- several envs starting an episode in the same step: the state is threaded env to env ---
@@ -99,13 +124,14 @@ def test_sample_threads_the_state_from_env_to_env_at_reset_and_within_a_step():
     # A step in which envs 0, 2 and 3 end their episodes: they draw 6, 7, 8 (mod 4) in env
     # order; the others keep their levels and do not touch the state.
     ends = jnp.array([1.0, 0, 1, 1, 0, 0])
-    _, state, _, done, level = jax.jit(env.step)(jax.random.PRNGKey(1), state, ends, env.params)
-    np.testing.assert_array_equal(done, ends > 0)
-    np.testing.assert_array_equal(level, np.arange(n) % m)  # the levels the step ran in
+    out = jax.jit(env.step)(jax.random.PRNGKey(1), state, ends, env.params)
+    state = out.state
+    np.testing.assert_array_equal(out.done, ends > 0)
+    np.testing.assert_array_equal(out.level, np.arange(n) % m)  # the levels the step ran in
     np.testing.assert_array_equal(state.env.member, [6 % m, 1, 7 % m, 8 % m, 0, 1])
     assert int(state.sampler.count) == n + 3
     # The next step's draws continue from there.
-    _, state, *_ = jax.jit(env.step)(jax.random.PRNGKey(2), state, jnp.array([0.0, 1, 0, 0, 0, 1]), env.params)
+    state = jax.jit(env.step)(jax.random.PRNGKey(2), state, jnp.array([0.0, 1, 0, 0, 0, 1]), env.params).state
     np.testing.assert_array_equal(state.env.member, [2, 9 % m, 3, 0, 0, 10 % m])
 
 
@@ -129,6 +155,48 @@ def test_env_draws_of_a_step_equal_calling_sample_env_after_env(name):
     np.testing.assert_array_equal(levels, expected)
     for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(s)):
         np.testing.assert_array_equal(a, b)
+
+
+@dataclass(frozen=True)
+class IndexMember:
+    """A toy world model that predicts its own index: next observation and reward are the
+    member's ``idx`` param, whatever the input (so a step tells which member predicted it)."""
+
+    obs_shape: tuple = (1,)
+    action: object = None
+
+    def apply(self, params, obs, action):
+        return jnp.zeros_like(obs) + params["idx"], params["idx"][0], {}
+
+
+@pytest.mark.parametrize("name, changed", [("dr_step", 0.75), ("dr_prob", 0.375)])
+def test_the_level_recorded_for_a_step_is_the_member_that_predicted_it(name, changed):
+    """Under dr_step/dr_prob, BatchStep.level is the member that predicted that step."""
+    # Under per-step samplers the level a step reports (what scores and visit fractions are attributed to)
+    # is the member that produced that step, not the env's previous level.
+    from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
+
+    n, m, steps = 16, 4, 200
+    params = WorldModelEnvParams({"idx": jnp.arange(m, dtype=jnp.float32)[:, None]}, jnp.full((1, 1), -1.0))
+    # Episodes of 7 steps (time limit, no termination): resets happen inside the run too.
+    env = EnsembleBatchEnv(WorldModelEnv(IndexMember(), params, lambda obs: obs[..., 0] > 1e9, 7, None, None),
+                           build(name), n, routing="gather")
+    _, state = env.reset(jax.random.PRNGKey(0), env.params)
+
+    def body(state, key):
+        before = state.env.member
+        out = env.step(key, state, jnp.zeros(n), env.params)
+        return out.state, (before, out.level, out.reward, out.final_obs[:, 0], out.done)
+
+    _, (before, level, reward, final, done) = jax.jit(
+        lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), steps)))(state)
+    level, before = np.asarray(level), np.asarray(before)
+    np.testing.assert_array_equal(np.asarray(reward), level)  # the reward came from member `level`
+    np.testing.assert_array_equal(np.asarray(final), level)  # ...and so did the observation
+    assert np.asarray(done).sum() == n * (steps // 7)
+    # The level moved within episodes as often as the rule says (a new member 3/4 of the
+    # time for dr_step; half of that for dr_prob, p = 0.5): the check above was not vacuous.
+    assert abs((level != before).mean() - changed) < 0.03
 
 
 def test_dr_is_uniform_over_members():

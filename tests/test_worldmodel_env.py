@@ -67,8 +67,8 @@ def test_batched_env_keeps_a_level_per_episode(wm_env):
     def body(state, key):
         k_act, k_step = jax.random.split(key)
         action = jax.random.randint(k_act, (8,), 0, 2)
-        obs, state, reward, done, level = env.step(k_step, state, action, env.params)
-        return state, (level, done)
+        out = env.step(k_step, state, action, env.params)
+        return out.state, (out.level, out.done)
 
     _, (levels, dones) = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 200)))(state)
     levels, dones = np.asarray(levels), np.asarray(dones)
@@ -150,9 +150,10 @@ def test_episodes_started_per_member_are_counted_where_levels_are_drawn():
     np.testing.assert_array_equal(state.episodes_started, [2, 2, 1, 1])  # reset: levels 0 1 2 3 0 1
     step = jax.jit(env.step)
     # Envs 0, 2, 3 end their episodes and draw levels 2, 3, 0; then envs 1, 5 draw 1, 2.
-    _, state, *_ = step(jax.random.PRNGKey(1), state, jnp.array([1.0, 0, 1, 1, 0, 0]), env.params)
+    state = step(jax.random.PRNGKey(1), state, jnp.array([1.0, 0, 1, 1, 0, 0]), env.params).state
     np.testing.assert_array_equal(state.episodes_started, [2 + 1, 2, 1 + 1, 1 + 1])
-    _, state, _, done, level = step(jax.random.PRNGKey(2), state, jnp.array([0.0, 1, 0, 0, 0, 1]), env.params)
+    out = step(jax.random.PRNGKey(2), state, jnp.array([0.0, 1, 0, 0, 0, 1]), env.params)
+    state, done, level = out.state, out.done, out.level
     np.testing.assert_array_equal(state.episodes_started, [3, 2 + 1, 2 + 1, 2])
     # on_rollout reports the rollout's count (the reset's draws in the first one), then
     # counts from zero; the steps' share of visits is a different figure.
@@ -162,7 +163,7 @@ def test_episodes_started_per_member_are_counted_where_levels_are_drawn():
     np.testing.assert_array_equal(state.episodes_started, [0, 0, 0, 0])
     np.testing.assert_allclose(metrics["sampler/visit_fraction"], np.bincount(np.asarray(level), minlength=m) / n)
     np.testing.assert_allclose(metrics["sampler/weights_last"], metrics["sampler/weights"])
-    _, state, *_ = step(jax.random.PRNGKey(3), state, jnp.array([0.0, 0, 0, 0, 1, 0]), env.params)
+    state = step(jax.random.PRNGKey(3), state, jnp.array([0.0, 0, 0, 0, 1, 0]), env.params).state
     np.testing.assert_array_equal(state.episodes_started, [0, 0, 0, 1])  # 11 mod 4
 
 
@@ -174,8 +175,8 @@ def test_episodes_started_match_the_rollouts_dones_in_the_world_model_env(wm_env
 
     def body(state, key):
         k_act, k_step = jax.random.split(key)
-        obs, state, reward, done, level = env.step(k_step, state, jax.random.randint(k_act, (8,), 0, 2), env.params)
-        return state, (level, done)
+        out = env.step(k_step, state, jax.random.randint(k_act, (8,), 0, 2), env.params)
+        return out.state, (out.level, out.done)
 
     state, (levels, dones) = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 200)))(state)
     levels, dones, last = np.asarray(levels), np.asarray(dones), np.asarray(state.env.member)
@@ -227,3 +228,68 @@ def test_results_report_episodes_started_per_member_over_the_run():
     # An agent that stepped no level-sampled env has neither.
     agent = stage.results(Agent(TrainedAgent(None, None, [{"env_steps": 100}])), {})["agent"]
     assert agent["episodes_started_per_level"] is None and agent["sampler_weights_last"] is None
+
+
+@pytest.mark.parametrize("name", ["dr_step", "dr_prob"])
+def test_each_step_comes_from_the_member_the_step_reports(wm_env, name):
+    """With grouped routing and per-step levels, each step is the prediction of the member it reports."""
+    # Levels changing within episodes, stepped by the grouped routing: every step's observation and reward
+    # are the prediction of the member ``BatchStep.level`` names (the level scores and visit counts are
+    # attributed to), not of the env's previous member.
+    from powerkit.registry import load_registry
+    from powerkit.worldmodels.member import predict_gathered
+
+    n, m = 24, wm_env.num_members
+    env = EnsembleBatchEnv(wm_env, load_registry().get("sampler", name).build(), n)
+    assert env.capacity is not None  # the grouped path
+    member, ensemble = wm_env.member, env.params.ensemble
+    obs, state = env.reset(jax.random.PRNGKey(0), env.params)
+
+    def body(carry, key):
+        obs, state = carry
+        k_act, k_step = jax.random.split(key)
+        action = jax.random.randint(k_act, (n,), 0, 2)
+        out = env.step(k_step, state, action, env.params)
+        own = predict_gathered(member, ensemble, out.level, obs, action)
+        other = predict_gathered(member, ensemble, (out.level + 1) % m, obs, action)
+        return (out.obs, out.state), (out.final_obs, out.reward, own, other, out.level, state.env.member)
+
+    _, (final, reward, own, other, level, before) = jax.jit(
+        lambda c: jax.lax.scan(body, c, jax.random.split(jax.random.PRNGKey(1), 40)))((obs, state))
+    np.testing.assert_allclose(final, own[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(reward, own[1], rtol=1e-5, atol=1e-6)
+    # Not vacuous: another member's prediction is told apart, and levels did change mid-episode.
+    assert (np.abs(np.asarray(other[0]) - np.asarray(final)).max(-1) > 1e-4).mean() > 0.9
+    assert (np.asarray(level) != np.asarray(before)).mean() > 0.25
+
+
+def test_plr_learns_scores_and_leaves_uniform_weights_inside_train_ppo(wm_env):
+    """PLR inside train_ppo: all members scored and seen, weights leave uniform, the clock counts episodes."""
+    # PLR in a real PPO run in the ensemble: after a few chunks every member has a score (seen), the
+    # scores are not zero, the logged last weights are not uniform, and the sampler's clock counts every
+    # episode the env started.
+    from powerkit.agents.ppo.networks import build_network
+    from powerkit.agents.ppo.params import PPOParams
+    from powerkit.agents.ppo.train import train_ppo
+    from powerkit.samplers.params import PLRParams
+    from powerkit.samplers.plr import make_plr
+
+    m = wm_env.num_members
+    env = EnsembleBatchEnv(wm_env, make_plr(PLRParams()), num_envs=16)
+    cfg = PPOParams(num_envs=16, num_steps=32, num_minibatches=2, update_epochs=2, hidden_size=32,
+                    total_timesteps=16 * 32 * 8, log_chunks=4)
+    states = []
+    trained = train_ppo(cfg, env, jax.random.PRNGKey(0), network=build_network(cfg, env),
+                        on_chunk=lambda i, plan, summary, state: states.append(state.env_state.sampler))
+    assert len(states) == 4 and len(trained.history) == 4
+    first, last = states[0], states[-1]
+    assert np.asarray(last.seen).all()
+    assert (np.asarray(last.scores) > 0).all()  # l1 value loss of real trajectories
+    assert not np.allclose(np.asarray(first.scores), np.asarray(last.scores))  # updated as training goes
+    weights = np.asarray(trained.history[-1]["sampler/weights_last"])
+    assert weights.shape == (m,) and np.isclose(weights.sum(), 1.0)
+    assert weights.max() - weights.min() > 0.05, weights
+    np.testing.assert_allclose(weights, np.asarray(env.sampler.weights(last)), rtol=1e-5)
+    # Every episode start drew a level: the clock is the run's episodes started.
+    started = sum(np.sum(h["sampler/episodes_started"]) for h in trained.history)
+    assert int(last.clock) == started > 16

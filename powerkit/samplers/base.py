@@ -24,10 +24,12 @@ SamplerState = Any
 
 
 class LevelScores(NamedTuple):
-    """One rollout's scores, aggregated per level over only the steps spent in that level.
+    """One rollout's scores per level, from the trajectories that ended in it.
 
-    ``score[i]`` is the mean per-step score of level ``i`` in this rollout and ``count[i]``
-    the number of steps behind it (0: the level was not visited, its score is meaningless).
+    A trajectory is an env's steps in one level until its episode ends or it changes level,
+    across rollouts; ``score[i]`` is the mean over level ``i``'s trajectories that ended in
+    this rollout of each one's mean per-step score, and ``count[i]`` how many ended (0: no
+    trajectory of level ``i`` ended, its score is meaningless).
     """
 
     score: jax.Array  # [num_levels] float

@@ -4,8 +4,9 @@ ensemble members), after Jiang et al. (2021b) and JaxUED's level sampler.
 Every member is in the buffer from the start. A member counts as *seen* once it has a
 score. At an episode start, once at least ``minimum_fill_ratio`` of the members are seen,
 the sampler replays (draws from the replay distribution over seen members) with
-probability ``replay_prob``, and always once every member is seen; otherwise it draws an
-unseen member, so members never scored are visited before replay takes over.
+probability ``replay_prob``; otherwise it draws a new level: an unseen member while there
+are any, else a uniformly random one (JaxUED's loop). ``replay_when_all_seen`` restores the
+original finite-set rule: always replay once every member is seen.
 """
 
 from __future__ import annotations
@@ -57,14 +58,28 @@ def replay_weights(state: PLRState, params: PLRParams) -> jax.Array:
     return (1.0 - rho) * p_s + rho * p_c
 
 
-def should_replay(state: PLRState, params: PLRParams, coin: jax.Array) -> jax.Array:
-    """Replay once enough members are seen: with probability ``replay_prob`` while unseen
-    members remain, always once every member is seen (as PLR does with a finite level set)."""
+def replay_probability(state: PLRState, params: PLRParams) -> jax.Array:
+    """The chance that the next episode replays: 0 until enough members are seen, then
+    ``replay_prob`` (1 once every member is seen, with ``replay_when_all_seen``)."""
     m = state.seen.shape[0]
     # Integer counts: a float fill ratio like 5/25 can round below 0.2 and miss the boundary.
     needed = max(1, math.ceil(params.minimum_fill_ratio * m - 1e-9))
     seen = state.seen.sum()
-    return (seen >= needed) & ((coin < params.replay_prob) | (seen == m))
+    p = jnp.asarray(params.replay_prob, jnp.float32)
+    if params.replay_when_all_seen:
+        p = jnp.where(seen == m, 1.0, p)
+    return jnp.where(seen >= needed, p, 0.0)
+
+
+def should_replay(state: PLRState, params: PLRParams, coin: jax.Array) -> jax.Array:
+    return coin < replay_probability(state, params)
+
+
+def new_level_weights(state: PLRState) -> jax.Array:
+    """A new level: an unseen member while there are any, else a uniformly random one."""
+    m = state.seen.shape[0]
+    unseen = ~state.seen
+    return jnp.where(unseen.any(), unseen / jnp.maximum(unseen.sum(), 1), jnp.full(m, 1.0 / m))
 
 
 def make_plr(params: PLRParams, registry=None) -> Sampler:
@@ -85,11 +100,7 @@ def make_plr(params: PLRParams, registry=None) -> Sampler:
     def sample(state: PLRState, key):
         k_coin, k_new, k_replay = jax.random.split(key, 3)
         m = state.scores.shape[0]
-        unseen = ~state.seen
-        # Unseen members first; the uniform fallback is only reached when all are seen (then
-        # should_replay is always true, so it is never used).
-        new_probs = jnp.where(unseen.any(), unseen / jnp.maximum(unseen.sum(), 1), jnp.full(m, 1.0 / m))
-        new_level = jax.random.choice(k_new, m, p=new_probs)
+        new_level = jax.random.choice(k_new, m, p=new_level_weights(state))
         weights = replay_weights(state, params)
         replay_level = jax.random.choice(k_replay, m, p=jnp.where(weights.sum() > 0, weights, 1.0 / m))
         level = jnp.where(should_replay(state, params, jax.random.uniform(k_coin)), replay_level, new_level)
@@ -103,9 +114,11 @@ def make_plr(params: PLRParams, registry=None) -> Sampler:
         )
 
     def weights(state: PLRState):
-        # What a replay draw would use; before any member is seen, the new-level draw is uniform.
-        w = replay_weights(state, params)
-        return jnp.where(w.sum() > 0, w, 1.0 / w.shape[0])
+        # The distribution the next episode's level is drawn from: replay and new-level draws mixed.
+        replay = replay_weights(state, params)
+        replay = jnp.where(replay.sum() > 0, replay, 1.0 / replay.shape[0])
+        p = replay_probability(state, params)
+        return p * replay + (1.0 - p) * new_level_weights(state)
 
     return Sampler(init=init, sample=sample, step_level=keep_level, update=update, weights=weights,
                    score=score_fn)

@@ -1,8 +1,9 @@
 """Regret approximations used to score levels: pure functions of a rollout.
 
-Each gives a per-step score ``[T, N]``; the training loop averages it per level over only
-the steps spent in that level (so a level is scored from a partial episode too, and never
-from another level's steps).
+Each gives a per-step score ``[T, N]``; the ensemble env averages it over each whole
+trajectory (an env's steps in one level until its episode ends or it changes level, across
+rollouts: ``worldmodels/env.py``'s ``trajectory_scores``), so a level is scored from whole
+trajectories, never from another level's steps nor from a fragment at a rollout's end.
 
 A score is either a plain function ``(rollout, num_levels) -> [T, N]`` or, when it keeps
 something across rollouts, a ``Score``: ``init(num_levels) -> state`` and ``update(state,

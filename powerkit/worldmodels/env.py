@@ -10,12 +10,12 @@ limit from a step counter.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from powerkit.agents.ppo.batch_env import RolloutSummary
+from powerkit.agents.ppo.batch_env import BatchStep, RolloutSummary
 from powerkit.envs.base import TerminationFn
 from powerkit.envs.spaces import ObsScale
 from powerkit.errors import PowerkitError
@@ -47,6 +47,7 @@ class WorldModelEnv:
         max_steps: int,
         observation_space: Any,
         action_space: Any,
+        projection: Callable[[jax.Array], jax.Array] | None = None,
     ):
         if termination_fn is None:
             raise PowerkitError("world_model: this env has no known termination function and a learned "
@@ -59,6 +60,7 @@ class WorldModelEnv:
         self._observation_space = observation_space
         self._action_space = action_space
         self.num_members = num_members(params.ensemble)
+        self.projection = projection  # predictions back inside the observation space (None: as predicted)
 
     @property
     def default_params(self) -> WorldModelEnvParams:
@@ -101,6 +103,8 @@ class WorldModelEnv:
         return jax.vmap(self._finish, (0, 0, 0, 0, None))(keys, states, next_obs, reward, params)
 
     def _finish(self, key, state, next_obs, reward, params):
+        if self.projection is not None:
+            next_obs = self.projection(next_obs)
         terminated = self.termination_fn(next_obs)
         time = state.time + 1
         truncated = time >= self.max_steps
@@ -129,6 +133,46 @@ class EnsembleEnvState(NamedTuple):
     # [num_levels] int32: episodes started in each level since the last ``on_rollout`` (the
     # levels ``sample`` drew: at ``reset``, then for every env whose episode ended in ``step``).
     episodes_started: jax.Array
+    # Per env [N]: the score of the trajectory it is in, accumulated across rollouts until the
+    # episode ends or the env changes level (``trajectory_scores``).
+    trajectory: "TrajectoryScore"
+
+
+class TrajectoryScore(NamedTuple):
+    total: jax.Array  # [N] sum of per-step scores so far
+    steps: jax.Array  # [N] steps so far
+    level: jax.Array  # [N] the level they were spent in
+
+    @classmethod
+    def empty(cls, num_envs: int) -> "TrajectoryScore":
+        return cls(jnp.zeros(num_envs), jnp.zeros(num_envs, jnp.int32), jnp.full(num_envs, -1, jnp.int32))
+
+
+def trajectory_scores(per_step: jax.Array, rollout: RolloutSummary, carried: TrajectoryScore, num_levels: int):
+    """Per-level scores of the trajectories that *ended* in this rollout, and what carries on.
+
+    A trajectory is an env's steps in one level until its episode ends or the env moves to
+    another level; its score is the mean per-step score over all of it, across rollouts (as
+    PLR scores a whole trajectory), so a level touched for one step at a rollout's end does
+    not get a full score from that step. Returns ``LevelScores`` (per level: the mean over its
+    trajectories that ended here; ``count``: how many) and the new carry."""
+    next_level = jnp.concatenate([rollout.level[1:], rollout.level[-1:]])
+    ends = rollout.done | (next_level != rollout.level)
+
+    def step(c, x):
+        score, level, end = x
+        same = level == c.level  # a trajectory carried from the last rollout in another level is dropped
+        total = jnp.where(same, c.total, 0.0) + score
+        steps = jnp.where(same, c.steps, 0) + 1
+        mean = total / steps
+        c = TrajectoryScore(jnp.where(end, 0.0, total), jnp.where(end, 0, steps), jnp.where(end, -1, level))
+        return c, (mean, end)
+
+    carried, (means, ended) = jax.lax.scan(step, carried, (per_step, rollout.level, ends))
+    levels = rollout.level.ravel()
+    count = jax.ops.segment_sum(ended.ravel().astype(jnp.int32), levels, num_levels)
+    total = jax.ops.segment_sum(jnp.where(ended, means, 0.0).ravel(), levels, num_levels)
+    return LevelScores(total / jnp.maximum(count, 1), count), carried
 
 
 class EnsembleBatchEnv:
@@ -185,28 +229,23 @@ class EnsembleBatchEnv:
         )
         score_state = self.score.init(self.num_levels) if self.score is not None else ()
         started = self._count_started(levels, jnp.ones(self.num_envs, bool))  # counted in the first rollout
-        return obs, EnsembleEnvState(env_state, sampler_state, score_state, started)
+        return obs, EnsembleEnvState(env_state, sampler_state, score_state, started,
+                                     TrajectoryScore.empty(self.num_envs))
 
     def step(self, key, state: EnsembleEnvState, action, params: WorldModelEnvParams):
         k_level, k_step, k_sample = jax.random.split(key, 3)
         n = self.num_envs
         member = step_levels(self.sampler, state.sampler, k_level, state.env.member)
         env_state = state.env._replace(member=member)
-        obs, env_state, reward, terminated, truncated, _ = self.env.step_batch(
+        obs, env_state, reward, terminated, truncated, info = self.env.step_batch(
             jax.random.split(k_step, n), env_state, action, params, self.capacity
         )
         done = terminated | truncated
         new_member, sampler_state = self._sample_for(state.sampler, jax.random.split(k_sample, n), done, member)
         env_state = env_state._replace(member=new_member)
         started = state.episodes_started + self._count_started(new_member, done)
-        return obs, state._replace(env=env_state, sampler=sampler_state, episodes_started=started), reward, done, member
-
-    def level_scores(self, per_step: jax.Array, rollout: RolloutSummary) -> LevelScores:
-        """Per-level mean of a per-step score over only the steps spent in each level."""
-        levels = rollout.level.ravel()
-        total = jax.ops.segment_sum(per_step.ravel(), levels, self.num_levels)
-        count = jax.ops.segment_sum(jnp.ones_like(levels), levels, self.num_levels)
-        return LevelScores(total / jnp.maximum(count, 1), count)
+        state = state._replace(env=env_state, sampler=sampler_state, episodes_started=started)
+        return BatchStep(obs, state, reward, done, member, truncated & ~terminated, info["final_observation"])
 
     def on_rollout(self, state: EnsembleEnvState, rollout: RolloutSummary):
         score_state = state.score
@@ -214,17 +253,18 @@ class EnsembleBatchEnv:
             per_step, score_state = self.score.update(score_state, rollout, self.num_levels)
         else:
             per_step = jnp.zeros_like(rollout.reward)
-        scores = self.level_scores(per_step, rollout)
+        scores, trajectory = trajectory_scores(per_step, rollout, state.trajectory, self.num_levels)
         sampler_state = self.sampler.update(state.sampler, scores) if self.sampler.uses_scores else state.sampler
+        steps = jax.ops.segment_sum(jnp.ones(rollout.level.size, jnp.int32), rollout.level.ravel(), self.num_levels)
         weights = self.sampler.weights(sampler_state)
         started = state.episodes_started
         # A chunk's summary averages metrics over its updates, except `*_last` (the last
         # update's) and counts such as `sampler/episodes_started` (summed): summarise_chunk.
         metrics = {
-            "sampler/visit_fraction": scores.count / jnp.maximum(scores.count.sum(), 1),  # steps per level
+            "sampler/visit_fraction": steps / jnp.maximum(steps.sum(), 1),  # steps per level
             "sampler/weights": weights,
             "sampler/weights_last": weights,
             "sampler/episodes_started": started,  # episodes per level
         }
-        return state._replace(sampler=sampler_state, score=score_state,
+        return state._replace(sampler=sampler_state, score=score_state, trajectory=trajectory,
                               episodes_started=jnp.zeros_like(started)), metrics

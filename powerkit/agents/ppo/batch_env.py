@@ -33,6 +33,20 @@ class RolloutSummary(NamedTuple):
     episode_return: jax.Array | None = None
 
 
+class BatchStep(NamedTuple):
+    """What a ``BatchEnv.step`` returns: every array ``[N, ...]``, auto-reset applied."""
+
+    obs: jax.Array  # the next observation (after a reset where the episode ended)
+    state: Any
+    reward: jax.Array
+    done: jax.Array  # the episode ended with this step: terminated or truncated
+    level: jax.Array  # where each env stepped
+    # The episode was cut by a time limit, not ended by the env's rule: PPO bootstraps from
+    # V(final_obs) there instead of treating the end as terminal.
+    truncated: jax.Array
+    final_obs: jax.Array  # the observation the step reached, before any reset
+
+
 class BatchEnv(Protocol):
     num_envs: int
     obs_shape: tuple[int, ...]
@@ -46,8 +60,8 @@ class BatchEnv(Protocol):
         """Observations ``[N, *obs_shape]`` and the batched state."""
 
     def step(self, key: jax.Array, state: Any, action: jax.Array,
-             params: Any) -> tuple[jax.Array, Any, jax.Array, jax.Array, jax.Array]:
-        """``obs, state, reward, done, level`` with auto-reset; ``level`` is where each env stepped."""
+             params: Any) -> BatchStep:
+        """One step of every env, auto-resetting where an episode ended."""
 
     def on_rollout(self, state: Any, rollout: RolloutSummary) -> tuple[Any, dict[str, jax.Array]]:
         """Called once per rollout inside jit; returns the new state and metrics to log."""
@@ -71,9 +85,10 @@ class GymnaxBatchEnv:
 
     def step(self, key, state, action, params=None):
         keys = jax.random.split(key, self.num_envs)
-        obs, state, reward, terminated, truncated, _ = jax.vmap(self.real_env.step)(keys, state, action)
-        done = terminated | truncated
-        return obs, state, reward, done, jnp.zeros(self.num_envs, jnp.int32)
+        obs, state, reward, terminated, truncated, info = jax.vmap(self.real_env.step)(keys, state, action)
+        # A time limit that coincides with a termination is a termination (nothing to bootstrap).
+        return BatchStep(obs, state, reward, terminated | truncated, jnp.zeros(self.num_envs, jnp.int32),
+                         truncated & ~terminated, info["final_observation"])
 
     def on_rollout(self, state, rollout):
         return state, {}

@@ -34,40 +34,48 @@ class Transition(NamedTuple):
     log_prob: jax.Array
     obs: jax.Array
     level: jax.Array
+    # V(s') of the observation a time limit cut the episode at (0 elsewhere): the episode
+    # did not end there, so its value is bootstrapped, not zeroed.
+    final_value: jax.Array
 
 
-def gae_advantages(reward, value, done, last_value, gamma: float, lam: float, continues=None):
+def gae_advantages(reward, value, done, last_value, gamma: float, lam: float, continues=None, final_value=None):
     """GAE(γ, λ) advantages and value targets of a ``[T, N]`` rollout.
 
-    ``continues[t] = 0`` also stops the λ-recursion after step ``t`` while keeping its
-    bootstrap: per-level scores cut it where an env changes level, so a level's score holds
-    none of another level's TD errors (without a cut, PPO's own advantages)."""
+    At ``done`` the recursion stops; the TD error there bootstraps from ``final_value``
+    (V of the pre-reset observation where a time limit truncated the episode, 0 where it
+    terminated). ``continues[t] = 0`` also stops the λ-recursion after step ``t`` while
+    keeping its bootstrap: per-level scores cut it where an env changes level, so a level's
+    score holds none of another level's TD errors (without a cut, PPO's own advantages)."""
     continues = jnp.ones_like(value) if continues is None else continues
+    final_value = jnp.zeros_like(value) if final_value is None else final_value
 
     def step(carry, xs):
-        r, v, d, cont = xs
+        r, v, d, cont, v_final = xs
         adv, next_value = carry
         not_done = 1.0 - d
-        delta = r + gamma * next_value * not_done - v
+        delta = r + gamma * (next_value * not_done + v_final) - v
         adv = delta + gamma * lam * not_done * cont * adv
         return (adv, v), adv
 
-    _, advantages = jax.lax.scan(step, (jnp.zeros_like(last_value), last_value), (reward, value, done, continues),
-                                 reverse=True)
+    _, advantages = jax.lax.scan(step, (jnp.zeros_like(last_value), last_value),
+                                 (reward, value, done, continues, final_value), reverse=True)
     return advantages, advantages + value
 
 
-def returns_to_go(reward, value, done, last_value, gamma: float, continues):
+def returns_to_go(reward, value, done, last_value, gamma: float, continues, final_value=None):
     """Discounted return-to-go within the episode and level of each step; bootstrapped from
-    V where either is cut short (the rollout's end, or ``continues[t] = 0``)."""
+    V where either is cut short (the rollout's end, ``continues[t] = 0``, a time limit)."""
+    final_value = jnp.zeros_like(value) if final_value is None else final_value
 
     def step(carry, xs):
-        r, v, d, cont = xs
+        r, v, d, cont, v_final = xs
         ret, next_value = carry
-        ret = r + gamma * (1.0 - d) * jnp.where(cont > 0, ret, next_value)
+        ret = r + gamma * ((1.0 - d) * jnp.where(cont > 0, ret, next_value) + v_final)
         return (ret, v), ret
 
-    return jax.lax.scan(step, (last_value, last_value), (reward, value, done, continues), reverse=True)[1]
+    return jax.lax.scan(step, (last_value, last_value), (reward, value, done, continues, final_value),
+                        reverse=True)[1]
 
 
 def same_level_next(level):
@@ -156,15 +164,28 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         log_prob = pi.log_prob(action)
         action, log_prob = action[0], log_prob[0]
         # The unclipped sample is what the policy's log-prob is of; the env gets it clipped.
-        next_obs, env_state, reward, next_done, level = env.step(k_env, env_state, env.action_spec.to_env(action), env_params)
+        out = env.step(k_env, env_state, env.action_spec.to_env(action), env_params)
+        next_done, reward = out.done, out.reward
         ep_ret = ep_ret + reward
         finished = jnp.where(next_done, ep_ret, 0.0)
         ep_ret = jnp.where(next_done, 0.0, ep_ret)
-        tr = Transition(done, next_done, action, value[0], reward * cfg.reward_scale, log_prob, obs, level)
-        return (params, env_state, next_obs, next_done, hidden, ep_ret, key), (tr, finished)
+        tr = Transition(done, next_done, action, value[0], reward * cfg.reward_scale, log_prob, obs, out.level,
+                        jnp.zeros_like(reward))
+        cut = (out.truncated, out.final_obs, hidden)  # for V(s') at time limits, after the scan
+        return (params, out.state, out.obs, next_done, hidden, ep_ret, key), (tr, finished, cut)
+
+    def truncation_values(params, cut):
+        """V(final_obs) where a time limit cut an episode (0 elsewhere): one batched network
+        step over the rollout, each from the hidden state after its own step."""
+        truncated, final_obs, hidden = cut
+        t, n = truncated.shape
+        hidden, final_obs = (x.reshape(t * n, *x.shape[2:]) for x in (hidden, final_obs))
+        _, _, value = network.apply(params, hidden, (final_obs[None], jnp.zeros((1, t * n), bool)))
+        return jnp.where(truncated, value[0].reshape(t, n), 0.0)
 
     def gae(traj: Transition, last_value, continues=None):
-        return gae_advantages(traj.reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda, continues)
+        return gae_advantages(traj.reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda, continues,
+                              traj.final_value)
 
     def loss_fn(params, init_hidden, traj: Transition, advantages, targets):
         _, pi, value = network.apply(params, init_hidden, (traj.obs, traj.reset))
@@ -184,8 +205,10 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
     def update(state: PPOState, env_params):
         init_hidden = state.hidden
         carry = (state.params, state.env_state, state.obs, state.done, state.hidden, state.episode_return, state.key)
-        carry, (traj, finished) = jax.lax.scan(functools.partial(rollout_step, env_params), carry, None, cfg.num_steps)
+        carry, (traj, finished, cut) = jax.lax.scan(functools.partial(rollout_step, env_params), carry, None,
+                                                    cfg.num_steps)
         params, env_state, obs, done, hidden, ep_ret, key = carry
+        traj = traj._replace(final_value=jax.lax.stop_gradient(truncation_values(params, cut)))
         _, _, last_value = network.apply(params, hidden, (obs[None], done[None]))
         advantages, targets = gae(traj, last_value[0])
 
@@ -222,7 +245,8 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         env_state, level_metrics = env.on_rollout(
             env_state, RolloutSummary(
                 traj.level, traj.value, traj.reward, traj.done, gae(traj, last_value[0], continues)[0],
-                returns_to_go(traj.reward, traj.value, traj.done, last_value[0], cfg.gamma, continues),
+                returns_to_go(traj.reward, traj.value, traj.done, last_value[0], cfg.gamma, continues,
+                              traj.final_value),
                 episode_return=finished * cfg.reward_scale,
             ),
         )

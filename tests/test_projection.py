@@ -1,0 +1,177 @@
+"""World-model predictions are projected back into the observation space: finite bounds
+clip, known (cos, sin) pairs go back on the unit circle, unbounded dimensions pass."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from powerkit.envs.gymnax_env import make_env
+from powerkit.envs.params import GymnaxEnvParams
+from powerkit.envs.projection import ObservationProjection
+from powerkit.envs.spaces import ActionSpec
+
+
+@pytest.fixture(scope="module")
+def envs():
+    return {e: make_env(GymnaxEnvParams(env_id=e)) for e in ("MountainCar-v0", "Acrobot-v1", "CartPole-v1",
+                                                               "Pendulum-v1")}
+
+
+def projection(envs, env_id) -> ObservationProjection:
+    return ObservationProjection.for_env(env_id, envs[env_id].observation_space())
+
+
+def test_mountain_car_bounds_clip_position_and_velocity(envs):
+    """MountainCar's bounded position and velocity are clipped to the space; in-bounds values untouched."""
+    # Both MountainCar dimensions are bounded ([-1.2, 0.6] and ±0.07): out-of-bounds predictions are
+    # clipped to the bound, in-bounds ones untouched.
+    proj = projection(envs, "MountainCar-v0")
+    obs = jnp.array([[-2.0, 0.1], [0.7, -0.5], [0.1, 0.01], [-1.2, 0.07]])
+    np.testing.assert_allclose(proj(obs), [[-1.2, 0.07], [0.6, -0.07], [0.1, 0.01], [-1.2, 0.07]], rtol=1e-6)
+    assert proj.circle_pairs == ()
+
+
+def test_acrobot_pairs_land_on_the_unit_circle_and_velocities_are_clipped(envs):
+    """Acrobot's (cos, sin) pairs are renormalised keeping the angle, its velocities clipped."""
+    # Acrobot's two (cos, sin) pairs are renormalised (the angle kept), its velocities clipped to ±4π and
+    # ±9π.
+    proj = projection(envs, "Acrobot-v1")
+    angles = jnp.array([[0.3, -2.0], [2.5, 1.0], [-1.0, 3.0]])
+    # Off the circle, every component still within [-1, 1] (so clipping does not touch the pairs).
+    scale = jnp.array([[0.7, 0.5], [1.05, 0.2], [0.9, 1.005]])
+    obs = jnp.concatenate([
+        (scale[:, :1] * jnp.stack([jnp.cos(angles[:, 0]), jnp.sin(angles[:, 0])], 1)),
+        (scale[:, 1:] * jnp.stack([jnp.cos(angles[:, 1]), jnp.sin(angles[:, 1])], 1)),
+        jnp.array([[20.0, -40.0], [-1.0, 2.0], [-13.0, 29.0]]),
+    ], 1)
+    out = np.asarray(jax.jit(proj)(obs))
+    for c, s, a in [(0, 1, 0), (2, 3, 1)]:
+        np.testing.assert_allclose(out[:, c] ** 2 + out[:, s] ** 2, 1.0, rtol=1e-6)
+        np.testing.assert_allclose(np.arctan2(out[:, s], out[:, c]), angles[:, a], rtol=1e-5)
+    np.testing.assert_allclose(out[:, 4:], [[4 * np.pi, -9 * np.pi], [-1.0, 2.0], [-4 * np.pi, 9 * np.pi]], rtol=1e-6)
+    # A pair clipped first still points the same way: (2, 2) -> (1, 1) -> (0.7071, 0.7071).
+    np.testing.assert_allclose(proj(jnp.array([2.0, 2.0, 1.0, 0.0, 0.0, 0.0]))[:2], [2 ** -0.5] * 2, rtol=1e-6)
+    # (0, 0) has no direction: left as it is (no NaN).
+    np.testing.assert_array_equal(proj(jnp.zeros(6)), np.zeros(6))
+
+
+def test_a_pair_with_a_component_past_one_keeps_its_angle(envs):
+    """A (cos, sin) pair with a component past 1 is renormalised without turning its angle."""
+    # The nearest point on the unit circle to a predicted (cos, sin) is the prediction renormalised: its
+    # angle must not change because one component exceeded 1.
+    proj = projection(envs, "Acrobot-v1")
+    angle, norm = -2.0, 1.3  # (cos, sin) = (-0.541, -1.182): sin is past -1
+    obs = jnp.array([norm * np.cos(angle), norm * np.sin(angle), 1.0, 0.0, 0.0, 0.0])
+    out = np.asarray(proj(obs))
+    np.testing.assert_allclose(np.arctan2(out[1], out[0]), angle, rtol=1e-5)  # got -2.0667
+
+
+def test_unbounded_dims_pass_unchanged(envs):
+    """Unbounded dims (gymnax's float32 max) pass unchanged; CartPole's bounded ones are clipped."""
+    # CartPole's velocities are unbounded (gymnax writes float32's max): a huge prediction passes
+    # unchanged, while its position and angle are clipped to their bounds.
+    proj = projection(envs, "CartPole-v1")
+    assert np.isinf(proj.low[1]) and np.isinf(proj.high[3]) and np.isfinite(proj.high[0])
+    obs = jnp.array([[1.0, 1e6, 0.1, -1e7], [5.0, -3.0, -0.5, 2.0]])
+    np.testing.assert_allclose(proj(obs), [[1.0, 1e6, 0.1, -1e7], [4.8, -3.0, -0.41887903, 2.0]], rtol=1e-6)
+
+
+def test_pendulum_pair_and_speed(envs):
+    """Pendulum's pair is renormalised and its speed clipped; pairs are only applied to their env."""
+    # Pendulum: one (cos, sin) pair, speed clipped to ±8; the known pairs belong to their env.
+    proj = projection(envs, "Pendulum-v1")
+    out = np.asarray(proj(jnp.array([0.3, 0.4, 9.0])))
+    np.testing.assert_allclose(out, [0.6, 0.8, 8.0], rtol=1e-6)
+    # The same space under another env id has no circle pairs: clipped only.
+    other = ObservationProjection.for_env("SomethingElse-v0", envs["Pendulum-v1"].observation_space())
+    np.testing.assert_allclose(other(jnp.array([0.3, 0.4, 9.0])), [0.3, 0.4, 8.0], rtol=1e-6)
+
+
+@dataclass(frozen=True)
+class DriftMember:
+    """A toy world model that moves the observation by ``params["scale"] * obs + params["drift"]``."""
+
+    obs_shape: tuple
+    action: ActionSpec
+
+    def apply(self, params, obs, action):
+        return obs * params["scale"] + params["drift"], jnp.zeros(()), {}
+
+
+# Per env: a start state and a drift that walks out of the space within a few dozen steps.
+CASES = {
+    # position and velocity both below their lower bounds (and never the goal)
+    "MountainCar-v0": ([-0.5, 0.0], [1.0, 1.0], [-0.05, -0.01]),
+    # (cos, sin) pairs grow off the circle, velocities past their bounds; never terminates
+    "Acrobot-v1": ([1.0, 0.0, 0.6, 0.8, 1.0, 1.0], [1.1] * 6, [0.0] * 6),
+}
+
+
+@pytest.mark.parametrize("env_id", list(CASES))
+def test_a_rollout_stays_inside_the_space_with_projection_and_leaves_it_without(envs, env_id):
+    """A rollout of an out-of-bounds member stays in the space with projection and leaves it without."""
+    # A member that predicts out of bounds: with the projection (model_env's default) every observation of
+    # a rollout is inside the space; without it they leave it.
+    from powerkit.stages import model_env
+
+    real = envs[env_id]
+    start, scale, drift = (np.asarray(x, np.float32) for x in CASES[env_id])
+    member = DriftMember(real.obs_shape, real.action_spec)
+    params = {"scale": jnp.asarray(scale)[None], "drift": jnp.asarray(drift)[None]}  # one member
+    ensemble = SimpleNamespace(member=member, params=params, holdout_params=None)
+    dataset = SimpleNamespace(start_obs=start[None])
+    space = real.observation_space()
+    low, high = np.asarray(space.low), np.asarray(space.high)
+
+    def rollout(env):
+        def body(state, key):
+            _, state, _, terminated, truncated, info = env.step(key, state, 0)
+            return state, (info["final_observation"], terminated | truncated)
+
+        _, state = env.reset_to_member(jax.random.PRNGKey(0), 0)
+        return jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 60)))(state)[1]
+
+    projected, done = rollout(model_env(real, ensemble, dataset, holdout=False))
+    assert not np.asarray(done).any()  # one episode throughout: the drift compounds
+    projected = np.asarray(projected)
+    assert (projected >= low - 1e-6).all() and (projected <= high + 1e-6).all()
+    raw, _ = rollout(model_env(real, ensemble, dataset, holdout=False, project=False))
+    raw = np.asarray(raw)
+    assert ((raw < low) | (raw > high)).any(-1)[-1]  # the last observation is outside the space
+    if env_id == "Acrobot-v1":
+        np.testing.assert_allclose(projected[:, 0] ** 2 + projected[:, 1] ** 2, 1.0, rtol=1e-5)
+        assert raw[-1, 0] ** 2 + raw[-1, 1] ** 2 > 2.0
+    else:
+        np.testing.assert_allclose(projected[-1], low, rtol=1e-6)  # pinned at the lower bounds
+
+
+def test_project_observations_is_on_by_default_in_the_manifest():
+    """world_model.project_observations defaults to true and can be switched off."""
+    from powerkit.manifest import load_manifest
+
+    tiny = Path(__file__).parents[1] / "experiments" / "tiny" / "cartpole.yaml"
+    assert load_manifest(tiny).manifest.world_model.project_observations is True
+    off = load_manifest(tiny, overrides=["world_model.project_observations=false"])
+    assert off.manifest.world_model.project_observations is False
+
+
+def test_observations_of_more_than_one_dimension_are_clipped_per_element():
+    """Bounds are flat per element; an image-shaped observation (batched or not) keeps its shape."""
+    import jax.numpy as jnp
+    from gymnax.environments import spaces
+
+    from powerkit.envs.projection import ObservationProjection
+
+    space = spaces.Box(low=0.0, high=1.0, shape=(2, 3))
+    project = ObservationProjection.for_env("Image-v0", space)
+    one = project(jnp.full((2, 3), 2.0))
+    assert one.shape == (2, 3) and float(one.max()) == 1.0
+    batch = project(jnp.linspace(-1, 2, 24).reshape(4, 2, 3))
+    assert batch.shape == (4, 2, 3) and float(batch.min()) == 0.0 and float(batch.max()) == 1.0
