@@ -1,6 +1,8 @@
-# POWER on CartPole-v1: curate a dataset with PPO checkpoints, train an ensemble of 10 MLP
-# world models, train a GRU PPO agent inside them (a random member per episode), and
-# evaluate it zero-shot in the real env.
+# POWER on CartPole-v1: curate a dataset of whole episodes from PPO checkpoints, train an
+# ensemble of 5 MLP world models until their validation loss stops improving, train a GRU
+# PPO agent inside them (a random member per episode), and evaluate it zero-shot in the
+# real env. (5 members of 3x200, as in the study: 10 of 3x256 trained to convergence cost
+# more than the quick start's 5-minute budget on a 2-core CPU.)
 name: cartpole
 seed: 0
 
@@ -18,10 +20,10 @@ dataset:
 world_model:
   plugin: mlp
   ensemble:
-    members: 10
+    members: 5
   params:
-    hidden_sizes: [256, 256, 256]
-    epochs: 8
+    hidden_sizes: [200, 200, 200]
+    max_steps: 100000
 
 sampler:
   plugin: dr

@@ -41,16 +41,18 @@ def world_models_key(data: dict, dataset: str, version: int = 1) -> str:
     params = dict(data["dataset"].get("params") or {})
     ratio = params.get("ratio", 100)
     subsample = {} if ratio >= 100 else {"ratio": ratio, "subsample_seed": params.get("subsample_seed", 0)}
-    world_model = dict(data["world_model"])
+    # routing and projection change how the agent's envs step, not what is trained.
+    world_model = {k: v for k, v in dict(data["world_model"]).items() if k != "project_observations"}
     ensemble = {k: v for k, v in dict(world_model.get("ensemble") or {}).items() if k != "routing"}
-    world_model["ensemble"] = ensemble  # routing changes how envs step, not what is trained
+    world_model["ensemble"] = ensemble
     key = {"dataset": dataset, "subsample": subsample, "world_model": world_model}
     return _digest(key if version == 1 else {**key, "format": version})
 
 
 def stage_keys(data: dict) -> dict[str, str]:
-    """Cache keys of the cacheable stages for a resolved manifest ``data`` (as the pipeline
-    computes them; a manifest without a world_model section has no world_models key)."""
+    """Cache keys of the cacheable stages for manifest ``data`` (the pipeline passes
+    ``stages.keyed_manifest``: defaults filled in; a manifest without a world_model section
+    has no world_models key)."""
     from powerkit.stages import DatasetStage, WorldModelsStage
 
     if data.get("dataset") is None:

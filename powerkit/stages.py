@@ -113,6 +113,18 @@ class Stage(abc.ABC):
         return self.resolved.components[stage].load()(self.resolved.params_of(stage), *args)
 
 
+def keyed_manifest(resolved: ResolvedManifest) -> dict[str, Any]:
+    """The manifest as the stage cache keys it: the cached stages' params with every default
+    filled in, so a changed default (a code change) is another key, not a stale hit."""
+    data = json.loads(json.dumps(resolved.data, default=str))
+    for stage in ("dataset", "world_model"):
+        if data.get(stage) is not None:
+            data[stage]["params"] = resolved.params_of(stage).model_dump(mode="json")
+    if data.get("world_model") is not None:
+        data["world_model"]["ensemble"] = resolved.manifest.world_model.ensemble.model_dump(mode="json")
+    return data
+
+
 @dataclass
 class Dataset:
     full: Any  # Transitions as made (and cached)
@@ -121,13 +133,13 @@ class Dataset:
 
 
 class DatasetStage(Stage):
-    name, files, version = "dataset", ("dataset.npz",), 2  # 2: frames once, episode ids, timeouts
+    name, files, version = "dataset", ("dataset.npz",), 3  # 3: curation records whole episodes
 
     def needed(self):
         return "dataset" in self.resolved.requires
 
     def cache_key(self, keys):
-        return dataset_key(self.resolved.data, self.version)
+        return dataset_key(keyed_manifest(self.resolved), self.version)
 
     def _split(self, full) -> Dataset:
         params = self.resolved.params_of("dataset")
@@ -157,14 +169,14 @@ class DatasetStage(Stage):
 
 
 class WorldModelsStage(Stage):
-    name, version = "world_models", 2  # 2: world_models.json names the member (the member protocol)
+    name, version = "world_models", 3  # 3: trained to convergence, episode split, per-split metrics
     files = ("world_models.json", "ensemble.msgpack", "ensemble_holdout.msgpack")
 
     def needed(self):
         return "world_models" in self.resolved.requires
 
     def cache_key(self, keys):
-        return world_models_key(self.resolved.data, keys["dataset"], self.version)
+        return world_models_key(keyed_manifest(self.resolved), keys["dataset"], self.version)
 
     def run(self, ctx, art):
         return self.component("world_model").train(ctx, art["dataset"].train, self.m.world_model.ensemble)
@@ -180,18 +192,27 @@ class WorldModelsStage(Stage):
         return load_ensemble(ctx.run_dir, self.component("world_model"))
 
     def results(self, ensemble, art):
-        train_loss, val_loss = np.asarray(ensemble.train_loss), np.asarray(ensemble.val_loss)
-        return {"world_models": {
-            "members": ensemble.members,
-            "train_loss": train_loss.tolist(),
-            "val_loss": val_loss.tolist(),
-            "train_loss_mean": float(train_loss.mean()),
-            "val_loss_mean": float(val_loss.mean()),
-            "val_loss_median": float(np.median(val_loss)),
-            **({"holdout_members": ensemble.holdout_members,
-                "holdout_train_loss": ensemble.holdout_history[-1]["train_loss"],
-                "holdout_val_loss": ensemble.holdout_history[-1]["val_loss"]} if ensemble.holdout_members else {}),
-        }}
+        return {"world_models": world_models_results(ensemble)}
+
+
+def world_models_results(ensemble) -> dict[str, Any]:
+    """results.json's world_models section: each number named for what it is. ``*_mse``:
+    the kept params' MSE over [next_obs, reward] in the env's units on a whole split;
+    ``half_mse`` the paper prototype's ½·MSE; ``normalised_mse`` per dimension over its
+    variance; ``train_minibatch_loss`` is not here (it is the history's running objective)."""
+    out: dict[str, Any] = {"members": ensemble.members, **ensemble.training}
+    for split, metrics in ensemble.metrics.items():
+        out.update({f"{split}_{name}": value for name, value in metrics.items()})
+    for split in ensemble.metrics:
+        mse = np.asarray(ensemble.metrics[split]["mse"], np.float64)
+        out.update({f"{split}_mse_mean": float(mse.mean()), f"{split}_mse_median": float(np.median(mse))})
+    if ensemble.holdout_members:
+        out.update({"holdout_members": ensemble.holdout_members,
+                    **{f"holdout_{k}": v for k, v in ensemble.holdout_training.items()},
+                    # Hold-out members train on the validation split: "on_val" is their own data.
+                    "holdout_mse_on_val_split": ensemble.holdout_metrics["val"]["mse"],
+                    "holdout_mse_on_train_split": ensemble.holdout_metrics["train"]["mse"]})
+    return out
 
 
 @dataclass
@@ -219,7 +240,8 @@ class AgentStage(Stage):
 
             # An agent that steps in the ensemble without asking for a sampler gets DR.
             sampler = sampler if sampler is not None else make_dr(None)
-            env = model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=False)
+            env = model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=False,
+                            project=self.m.world_model.project_observations)
             return EnsembleBatchEnv(env, sampler, num_envs, routing=self.m.world_model.ensemble.routing)
         if "real_env" in self.resolved.requires:
             from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
@@ -235,7 +257,8 @@ class AgentStage(Stage):
         if self.m.evaluate.curve_episodes:
             monitors.append(RealEnvCurve(ctx.env, self.m.evaluate.curve_episodes, self.m.evaluate.seeds, ctx.key))
         if ensemble is not None and ensemble.holdout_params is not None:
-            env = model_env(ctx.env, ensemble, art["dataset"].train, holdout=True)
+            env = model_env(ctx.env, ensemble, art["dataset"].train, holdout=True,
+                            project=self.m.world_model.project_observations)
             monitors.append(HoldoutMonitor(env, self.m.agent.early_stopping, ctx.run_dir, ctx.logger, ctx.key))
         return monitors
 
@@ -306,10 +329,14 @@ class EvaluateStage(Stage):
                 ctx.run_dir / "checkpoints" / f"agent-{step}.msgpack", trained.params))
             evaluation = evaluate(selected)
             evaluation["checkpoint"] = f"selected (step {step})"
-            evaluation["last_checkpoint_return_mean"] = evaluate(trained)["return_mean"]
+            last = evaluate(trained)
+            evaluation["last_checkpoint_return_mean"] = last["return_mean"]
+            # An evaluate plugin need not report sampled actions (only return_mean is required).
+            if "return_mean_sampled" in last:
+                evaluation["last_checkpoint_return_mean_sampled"] = last["return_mean_sampled"]
             evaluation["last_checkpoint_step"] = trained.env_steps
-        ctx.logger.log("evaluate", trained.env_steps, {
-            "return_mean": evaluation["return_mean"], "random_return_mean": evaluation["random_return_mean"]})
+        logged = ("return_mean", "return_mean_sampled", "random_return_mean")
+        ctx.logger.log("evaluate", trained.env_steps, {k: evaluation[k] for k in logged if k in evaluation})
         return evaluation
 
     def results(self, evaluation, art):
@@ -319,16 +346,20 @@ class EvaluateStage(Stage):
 STAGES: tuple[type[Stage], ...] = (DatasetStage, WorldModelsStage, AgentStage, EvaluateStage)
 
 
-def model_env(real_env, ensemble, dataset, holdout: bool):
+def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True):
     """A ``WorldModelEnv`` over the ensemble's members (or its hold-out members), starting
-    from the dataset's episode starts, ending by the real env's rules."""
+    from the dataset's episode starts, ending by the real env's rules, its predictions kept
+    inside the observation space (``project``)."""
     import jax.numpy as jnp
 
+    from powerkit.envs.projection import ObservationProjection
     from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
 
     params = ensemble.holdout_params if holdout else ensemble.params
+    space = real_env.observation_space()
+    projection = ObservationProjection.for_env(real_env.env_id, space) if project else None
     return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(dataset.start_obs)),
-                         real_env.termination_fn, real_env.max_steps, real_env.observation_space(),
-                         real_env.action_space())
+                         real_env.termination_fn, real_env.max_steps, space, real_env.action_space(),
+                         projection=projection)
 
 

@@ -60,37 +60,19 @@ class UniformPolicy:
         return (pi.mode() if deterministic else pi.sample(seed=key)), carry
 
 
-def curated_transitions(rows, env_id, source):
-    """Collected ``[T, N]`` rows as curation stores them: env-major, each observation once
-    (``frames_once``), with episode ids and timeouts where an episode was cut."""
-    import numpy as np
-
-    from powerkit.data.curation import env_major
-    from powerkit.data.transitions import Transitions, frames_once
-
-    flat = env_major(rows)
-    links = flat["links"]
-    cut = ~(flat["terminated"] | flat["truncated"] | links)  # a window's end: the episode goes on unrecorded
-    frames, obs_index, next_index = frames_once(flat["obs"].astype(np.float32), flat["next_obs"].astype(np.float32),
-                                                links)
-    return Transitions(
-        frames=frames, obs_index=obs_index, next_index=next_index, action=flat["action"].astype(np.int32),
-        reward=flat["reward"].astype(np.float32), terminated=flat["terminated"].astype(bool),
-        timeout=(flat["truncated"] | cut).astype(bool), episode_id=flat["episode_id"].astype(np.int64),
-        start_index=obs_index[flat["is_start"]], env_id=env_id, source=source,
-    )
-
-
 @pytest.fixture(scope="session")
 def random_cartpole_data(cartpole_env):
-    """20k CartPole transitions from a uniformly random policy (no PPO: fast, broad states)."""
+    """20k CartPole transitions of whole episodes from a uniformly random policy (no PPO: fast, broad states)."""
     import jax
 
-    from powerkit.data.curation import collect
+    from powerkit.data.curation import collect_episodes, episodes_to_transitions
 
     env = cartpole_env
-    rows = jax.device_get(jax.jit(lambda k: collect(env, UniformPolicy(env), None, k, 64, 320))(jax.random.PRNGKey(0)))
-    return curated_transitions(rows, "CartPole-v1", "random policy")
+    rows = collect_episodes(env, UniformPolicy(env), None, jax.random.PRNGKey(0), 20_000)
+    # Shuffled at row level, as curation stores it: rows(np.arange(n)) is a random subset of rows.
+    data = episodes_to_transitions([rows], env.action_spec, jax.random.PRNGKey(1), env_id="CartPole-v1",
+                                   source="random policy")
+    return data
 
 
 class StubContext:
@@ -111,13 +93,53 @@ class StubContext:
 
 @pytest.fixture(scope="session")
 def trained_ensemble(cartpole_env, random_cartpole_data):
-    """A 3-member ensemble trained on random-policy CartPole data (shared by several tests)."""
+    """A 3-member ensemble trained on random-policy CartPole data (shared by several tests):
+    about 6 epochs of the training split (the cap stops it: 6 measurements, one per epoch)."""
     import jax
 
     from powerkit.manifest import EnsembleSpec
     from powerkit.worldmodels.mlp import make_mlp_world_model
     from powerkit.worldmodels.params import MLPWorldModelParams
 
-    params = MLPWorldModelParams(hidden_sizes=[128, 128], epochs=6, batch_size=128)
+    params = MLPWorldModelParams(hidden_sizes=[128, 128], max_steps=840, eval_every=140, batch_size=128)
     ctx = StubContext(cartpole_env, jax.random.PRNGKey(1))
     return make_mlp_world_model(params).train(ctx, random_cartpole_data, EnsembleSpec(members=3))
+
+
+@pytest.fixture(scope="session")
+def small_cartpole_split(random_cartpole_data):
+    """4096 random-policy CartPole rows split by episode (80/20): (train, val), for quick
+    world-model training tests."""
+    import jax
+    import numpy as np
+
+    from powerkit.worldmodels.train import split_dataset
+
+    return split_dataset(random_cartpole_data.rows(np.arange(4096)), 0.2, jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="session")
+def patience_run(small_cartpole_split):
+    """Three small MLP members trained together with a high constant learning rate, one
+    epoch between measurements and patience 2: they stop by patience at different steps and
+    their validation curves are noisy. A namespace: member, cfg, train, val, example,
+    init_keys, data_keys, kept (params), history, summary."""
+    from types import SimpleNamespace
+
+    import jax
+    import numpy as np
+
+    from powerkit.envs.spaces import ActionSpec
+    from powerkit.worldmodels import train as wm_train
+    from powerkit.worldmodels.mlp import MLPMember
+    from powerkit.worldmodels.params import MLPWorldModelParams
+
+    train, val = small_cartpole_split
+    member = MLPMember((4,), ActionSpec(discrete=True, size=2), (32, 32))
+    cfg = MLPWorldModelParams(hidden_sizes=[32, 32], batch_size=256, lr=5e-2, lr_final_fraction=1.0,
+                              max_steps=600, eval_every=1, patience=2, min_improvement=0.0)
+    example = train.batch(np.arange(len(train)))
+    init_keys, data_keys = wm_train.member_keys_for(jax.random.PRNGKey(3), 3)
+    kept, history, summary = wm_train.train_members(member, cfg, train, val, example, init_keys, data_keys)
+    return SimpleNamespace(member=member, cfg=cfg, train=train, val=val, example=example, init_keys=init_keys,
+                           data_keys=data_keys, kept=kept, history=history, summary=summary)

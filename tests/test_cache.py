@@ -60,3 +60,21 @@ def test_stage_cache_stores_and_restores_the_files_it_is_given(tmp_path):
     # No cache root: storing is a no-op and restoring always misses.
     StageCache(None).store("dataset", "k1", run, ("a.bin",))
     assert not StageCache(None).restore("dataset", "k1", other, ("a.bin",))
+
+
+def test_the_cache_keys_params_with_their_defaults_filled_in():
+    """A default written out is the same key as one left out, and a changed value (or a
+    changed default: a code change) is another key, never a stale hit."""
+    from powerkit.manifest import load_manifest
+
+    def keys(*overrides):
+        resolved = load_manifest("experiments/tiny/cartpole.yaml", list(overrides))
+        dataset = DatasetStage(resolved).cache_key({})
+        return dataset, WorldModelsStage(resolved).cache_key({"dataset": dataset})
+
+    base = keys()
+    assert keys("world_model.params.patience=5") == base  # 5 is the default
+    other = keys("world_model.params.patience=6")
+    assert other[0] == base[0] and other[1] != base[1]
+    assert keys("world_model.project_observations=false") == base  # how the agent's envs step only
+    assert keys("dataset.params.ppo.ent_coef=0.02")[0] != base[0]

@@ -32,7 +32,7 @@ dataset:
   params: {transitions: 2000, checkpoints: 4}
 world_model:
   plugin: mlp
-  params: {epochs: 1}
+  params: {max_steps: 20}
   ensemble: {members: 3}
 sampler:
   plugin: dr
@@ -147,7 +147,7 @@ def test_wrong_type_keeps_pydantic_message(write, registry):
 
 
 def test_list_items_are_addressed_by_index(write, registry):
-    path = write(**r("{epochs: 1}", "{epochs: 1, hidden_sizes: [64, wide]}"))
+    path = write(**r("{max_steps: 20}", "{max_steps: 20, hidden_sizes: [64, wide]}"))
     [problem] = problems_of(path, registry)
     assert problem.startswith("world_model.params.hidden_sizes[1]: Input should be a valid integer")
     assert where(records_of(path, registry)[0]) == pos(path, "wide")
@@ -295,7 +295,7 @@ def test_overrides_are_applied_and_typed(write, registry):
 
 
 def test_a_list_item_is_overridden_by_the_path_problems_print(write, registry):
-    path = write(**r("{epochs: 1}", "{epochs: 1, hidden_sizes: [32, 32]}"))
+    path = write(**r("{max_steps: 20}", "{max_steps: 20, hidden_sizes: [32, 32]}"))
     resolved = load_manifest(path, ["world_model.params.hidden_sizes[0]=64"], registry=registry)
     assert resolved.data["world_model"]["params"]["hidden_sizes"] == [64, 32]
     assert problems_of(path, registry, ["world_model.params.hidden_sizes[9]=64"]) == [
@@ -474,7 +474,7 @@ def test_json_schema_accepts_what_validate_accepts_and_rejects_a_typo(registry):
 
 # --- optional sections, checked against what the agent requires ---------------------------
 
-WORLD_MODEL_SECTION = "world_model:\n  plugin: mlp\n  params: {epochs: 1}\n  ensemble: {members: 3}\n"
+WORLD_MODEL_SECTION = "world_model:\n  plugin: mlp\n  params: {max_steps: 20}\n  ensemble: {members: 3}\n"
 SAMPLER_SECTION = "sampler:\n  plugin: dr\n"
 
 

@@ -63,7 +63,10 @@ def test_linear_world_model_plugin_beats_zero_change_and_trains_an_agent(tmp_pat
     data = Transitions.load(run / "dataset.npz")
     target = np.concatenate([data.next_obs - data.obs, (data.reward - data.reward.mean())[:, None]], 1)
     zero_change = float((target**2).mean())
-    assert r["world_models"]["val_loss_mean"] < 0.1 * zero_change, (r["world_models"]["val_loss_mean"], zero_change)
+    # val_mse_mean: the kept params' raw MSE over [next_obs, reward] on the validation split,
+    # against predicting no change and the mean reward.
+    assert r["world_models"]["val_mse_mean"] < 0.1 * zero_change, (r["world_models"]["val_mse_mean"], zero_change)
+    assert r["world_models"]["stop_reason"] and len(r["world_models"]["steps"]) == r["world_models"]["members"]
     assert json.loads((run / "world_models.json").read_text())["member"]["obs_shape"] == [4]
     assert r["agent"]["env_steps"] > 0 and r["agent"]["in_model_return_mean"] > 0
 
@@ -80,11 +83,19 @@ def test_host_fed_minibatches_train_the_same_members_as_device_fed(random_cartpo
     data = random_cartpole_data.rows(np.arange(4000))
     trained = {}
     for feed in ("device", "host"):
-        wm = linear.make_linear_world_model(linear.LinearWorldModelParams(feed=feed, epochs=2, batch_size=128))
+        # Two measurements, one epoch (~28 minibatches of 128) apart.
+        params = linear.LinearWorldModelParams(feed=feed, max_steps=40, eval_every=28, batch_size=128)
+        wm = linear.make_linear_world_model(params)
         trained[feed] = wm.train(StubContext(cartpole_env, jax.random.PRNGKey(0)), data, EnsembleSpec(members=3))
     for a, b in zip(jax.tree.leaves(trained["device"].params), jax.tree.leaves(trained["host"].params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(trained["device"].val_loss, trained["host"].val_loss, rtol=1e-5)
+    assert len(trained["host"].history) == len(trained["device"].history) == 2
+    for key in ("steps", "best_step", "stop_reason"):
+        assert trained["host"].training[key] == trained["device"].training[key]
+    for a, b in zip(trained["host"].history, trained["device"].history):
+        assert a["step"] == b["step"]
+        np.testing.assert_allclose(a["val_loss"], b["val_loss"], rtol=1e-5)
 
 
 def test_an_mlp_member_refuses_host_feed(random_cartpole_data, cartpole_env):
@@ -96,7 +107,7 @@ def test_an_mlp_member_refuses_host_feed(random_cartpole_data, cartpole_env):
     from powerkit.worldmodels.params import MLPWorldModelParams
     from tests.conftest import StubContext
 
-    wm = make_mlp_world_model(MLPWorldModelParams(hidden_sizes=[8], epochs=1, feed="host"))
+    wm = make_mlp_world_model(MLPWorldModelParams(hidden_sizes=[8], max_steps=1, feed="host"))
     with pytest.raises(PowerkitError, match="feed: device"):
         wm.train(StubContext(cartpole_env, jax.random.PRNGKey(0)), random_cartpole_data, EnsembleSpec(members=2))
 

@@ -38,14 +38,27 @@ def test_run_directory_holds_every_output(tiny_run):
 
 def test_results_json_has_the_documented_shape(tiny_run):
     r = results(tiny_run)
-    assert r["dataset"]["transitions"] == 20000
+    # Whole episodes until each checkpoint's share: at least the requested rows, less than an
+    # episode (500 steps) more per checkpoint.
+    assert 20000 <= r["dataset"]["transitions"] < 20000 + 5 * 500
     assert len(r["dataset"]["behavior_returns"]) == 5
     # Behaviour spans random play to a trained policy (the paper's Figure 2).
     assert r["dataset"]["behavior_returns"][0] < 50 < max(r["dataset"]["behavior_returns"])
     wm = r["world_models"]
-    assert wm["members"] == 4 and len(wm["train_loss"]) == 4 and len(wm["val_loss"]) == 4
-    assert wm["val_loss_median"] == pytest.approx(float(np.median(wm["val_loss"])))
-    assert r["agent"]["env_steps"] > 0 and r["agent"]["in_model_return_mean"] > 0
+    assert wm["members"] == 4 and len(wm["train_mse"]) == 4 and len(wm["val_mse"]) == 4
+    assert wm["val_mse_median"] == pytest.approx(float(np.median(wm["val_mse"])))
+    np.testing.assert_allclose(wm["val_half_mse"], 0.5 * np.asarray(wm["val_mse"]), rtol=1e-6)
+    assert len(wm["val_mse_per_dim"]) == 4 and len(wm["val_mse_per_dim"][0]) == 5  # 4 obs dims, reward
+    # The tiny manifest's short cap stops its members (recorded as such), each at the cap.
+    assert wm["stop_reason"] == ["cap"] * 4 and all(s >= 400 for s in wm["steps"]) and wm["diverged"] == [False] * 4
+    assert r["agent"]["env_steps"] > 0
+    # The agent learned inside the models: CartPole pays +1 a step, so any return is > 0; a
+    # random policy lasts ~24 steps (the eval's random_return_mean). Measured: in-model 317
+    # at the end, the curve 96 → 317 over the 4 chunks.
+    in_model = r["agent"]["curve"]["in_model_return"]
+    assert r["agent"]["in_model_return_mean"] == in_model[-1]
+    assert in_model[-1] >= 4 * r["eval"]["random_return_mean"], (in_model, r["eval"]["random_return_mean"])
+    assert in_model[-1] > in_model[0] + 100, in_model
     assert r["eval"]["env"] == "CartPole-v1" and r["eval"]["episodes"] == 20
     assert set(r["timings_s"]) == {"dataset", "world_models", "agent", "evaluate"}
 
@@ -86,13 +99,16 @@ def test_curated_dataset_stores_each_observation_once_and_keeps_whole_episodes(t
     every row carries its episode and whether it was cut, each episode's rows are consistent,
     and each observation is stored once (frames_once)."""
     from powerkit.data.transitions import Transitions
-    from tests.test_transitions import assert_each_observation_stored_once, assert_episodes_consistent
+    from tests.test_transitions import assert_each_observation_stored_once, assert_whole_episodes
 
     data = Transitions.load(tiny_run / "dataset.npz")
-    assert len(data) == 20000 and data.obs_shape == (4,)
-    assert_episodes_consistent(data)
+    assert len(data) >= 20000 and data.obs_shape == (4,)
+    assert_whole_episodes(data)  # curation records whole episodes, never a window's first steps
+    # A timeout is CartPole's 500-step limit, never a collection window's end.
+    lengths = np.bincount(data.episode_id - data.episode_id.min())
+    timed_out = np.unique(data.episode_id[data.timeout]) - data.episode_id.min()
+    assert (lengths[timed_out] == 500).all() and data.terminated.sum() > 0
     assert_each_observation_stored_once(data)
-    assert data.terminated.any() and data.timeout.any()
     # The rows were shuffled at transition level: collection order is not the stored order.
     assert not (np.diff(data.obs_index) > 0).all()
     # Episodes start at reset states: the start frames are exactly the episodes' first rows' s.
@@ -113,11 +129,12 @@ def test_another_sampler_reuses_the_cached_dataset_and_ensemble(tiny_run, stage_
     copy, made = Transitions.load(saved), Transitions.load(out / "dataset.npz")
     np.testing.assert_array_equal(copy.obs, made.obs)
     np.testing.assert_array_equal(copy.action, made.action)
-    assert r["world_models"]["val_loss"] == base["world_models"]["val_loss"]
+    assert r["world_models"]["val_mse"] == base["world_models"]["val_mse"]
     assert r["agent"]["sampler"] == "dr_step"
     # Another world-model setting is a different ensemble: only the dataset is reused.
-    out2 = run_pipeline(load_manifest(TINY, overrides=["world_model.params.epochs=1", "agent.params.total_timesteps=8192"]),
-                        out=tmp_path / "epochs1", show_progress=False, cache=stage_cache)
+    out2 = run_pipeline(load_manifest(TINY, overrides=["world_model.params.max_steps=100",
+                                                      "agent.params.total_timesteps=8192"]),
+                        out=tmp_path / "steps100", show_progress=False, cache=stage_cache)
     assert results(out2)["cached_stages"] == ["dataset"]
 
 
@@ -155,7 +172,7 @@ def test_file_dataset_reloads_a_saved_dataset(tiny_run, cartpole_env):
     data = load_dataset(FileDatasetParams(path=str(tiny_run / "dataset.npz")), ctx)
     original = Transitions.load(tiny_run / "dataset.npz")
     np.testing.assert_array_equal(data.obs, original.obs)
-    assert len(data) == 20000 and data.behavior_returns == original.behavior_returns
+    assert len(data) == len(original) >= 20000 and data.behavior_returns == original.behavior_returns
 
 
 def test_holdout_members_select_the_checkpoint_that_is_evaluated(tiny_run, stage_cache, tmp_path):
@@ -166,7 +183,10 @@ def test_holdout_members_select_the_checkpoint_that_is_evaluated(tiny_run, stage
     r = results(out)
     assert r["cached_stages"] == ["dataset"]  # hold-out members make it another ensemble
     h = r["holdout"]
-    assert h["members"] == 2 and len(r["world_models"]["holdout_val_loss"]) == 2
+    wm = r["world_models"]
+    assert h["members"] == 2 and len(wm["holdout_mse_on_val_split"]) == 2 and len(wm["holdout_mse_on_train_split"]) == 2
+    # Hold-out members get the median training member's steps (whole epochs of their split).
+    assert abs(wm["holdout_steps"][0] - np.median(wm["best_step"])) <= 2000 // 256 + 1
     steps = [point["step"] for point in h["curve"]]
     assert h["selected_step"] in steps and len(steps) == 4  # one point per interval (log_chunks)
     best = max(h["curve"], key=lambda p: p["holdout_lcb"])

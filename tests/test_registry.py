@@ -50,7 +50,7 @@ MANIFEST = """
 name: plugin-test
 env: {plugin: gymnax}
 dataset: {plugin: curated, params: {transitions: 2000}}
-world_model: {plugin: mlp, params: {epochs: 1}, ensemble: {members: 3}}
+world_model: {plugin: mlp, params: {max_steps: 20}, ensemble: {members: 3}}
 sampler: {plugin: SAMPLER, params: PARAMS}
 agent: {plugin: ppo_rnn, params: {total_timesteps: 1000}}
 evaluate: {plugin: real_env, params: {episodes: 5}}

@@ -3,27 +3,29 @@ import jax.numpy as jnp
 import numpy as np
 
 from powerkit.worldmodels import train as wm_train
-from powerkit.envs.spaces import ActionSpec
 from powerkit.worldmodels.member import predict_member
-from powerkit.worldmodels.mlp import MLPMember, apply_grouped, apply_layers
-from powerkit.worldmodels.params import MLPWorldModelParams
+from powerkit.worldmodels.mlp import apply_grouped, apply_layers
 
 
-def test_vmapped_training_matches_each_member_trained_alone(random_cartpole_data):
-    member = MLPMember((4,), ActionSpec(discrete=True, size=2), (32, 32))
-    cfg = MLPWorldModelParams(hidden_sizes=[32, 32], epochs=2, batch_size=256)
-    small = random_cartpole_data.rows(np.arange(4096))
-    rows = wm_train.DeviceRows.of(small)
-    example = small.batch(np.arange(len(small)))
-    init_keys, data_keys = wm_train.member_keys_for(jax.random.PRNGKey(3), 3)
-    together, hist = wm_train.train_members(member, cfg, rows, rows, example, init_keys, data_keys)
+def test_vmapped_training_matches_each_member_trained_alone(patience_run):
+    """A member trained alone equals the same member in the vmapped ensemble, stopping step included."""
+    # Member i depends only on its own keys: trained alone it has the same kept params, the same
+    # validation curve while it trains, and stops at the same step as inside the vmapped ensemble (early
+    # stopping is per member).
+    run = patience_run
+    summary, hist = run.summary, run.history
+    assert len(set(summary["steps"])) > 1, summary  # the members stop at different steps (by patience)
     for i in range(3):
-        alone, hist_i = wm_train.train_members(
-            member, cfg, rows, rows, example, init_keys[i : i + 1], data_keys[i : i + 1]
+        alone, hist_i, summary_i = wm_train.train_members(
+            run.member, run.cfg, run.train, run.val, run.example, run.init_keys[i : i + 1], run.data_keys[i : i + 1]
         )
-        for layer_t, layer_a in zip(together.layers, alone.layers):
+        for layer_t, layer_a in zip(run.kept.layers, alone.layers):
             np.testing.assert_allclose(layer_t["w"][i], layer_a["w"][0], rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(hist[-1]["val_loss"][i], hist_i[-1]["val_loss"][0], rtol=1e-3)
+        assert {k: v[0] for k, v in summary_i.items()} == {k: v[i] for k, v in summary.items()}
+        # Alone it stops when it stops; inside the ensemble the rows go on until all have.
+        assert hist_i[-1]["step"] == summary["steps"][i]
+        np.testing.assert_allclose([r["val_loss"][0] for r in hist_i],
+                                   [r["val_loss"][i] for r in hist[: len(hist_i)]], rtol=1e-3)
 
 
 def test_members_differ_in_params_and_predictions(trained_ensemble, random_cartpole_data):
@@ -59,11 +61,21 @@ def test_trained_ensemble_predicts_held_out_transitions(trained_ensemble, cartpo
 
 
 def test_recorded_losses_are_per_member_and_finite(trained_ensemble):
-    assert len(trained_ensemble.history) == 6
+    """History rows are per measurement up to the cap, with per-member losses; the cap stopped the fixture."""
+    # The history has one row per validation measurement (every whole epoch here) up to the cap, each with
+    # per-member losses; the cap stopped every member of this fixture.
+    hist, training = trained_ensemble.history, trained_ensemble.training
+    epoch = hist[0]["step"]  # eval_every 140 = one epoch of ~140 minibatches of 128
+    assert 130 <= epoch <= 150
+    assert [r["step"] for r in hist] == [epoch * (i + 1) for i in range(len(hist))]
+    assert hist[-2]["step"] < 840 <= hist[-1]["step"]  # stopped at the first measurement past the cap
+    assert all(len(r["train_minibatch_loss"]) == 3 and len(r["val_loss"]) == 3 for r in hist)
+    assert training["stop_reason"] == ["cap"] * 3 and training["steps"] == [hist[-1]["step"]] * 3
+    assert training["diverged"] == [False] * 3
     assert len(trained_ensemble.train_loss) == 3 and len(trained_ensemble.val_loss) == 3
     assert np.isfinite(trained_ensemble.val_loss).all()
     # Training reduces the loss.
-    first, last = trained_ensemble.history[0]["val_loss"], trained_ensemble.history[-1]["val_loss"]
+    first, last = hist[0]["val_loss"], hist[-1]["val_loss"]
     assert np.mean(last) < np.mean(first)
 
 

@@ -22,7 +22,8 @@ world_model:
     members: 4
   params:
     hidden_sizes: [128, 128]
-    epochs: 5
+    max_steps: 400        # tests: a short cap (the cap stops these members, not patience)
+    eval_every: 100
 
 sampler:
   plugin: dr

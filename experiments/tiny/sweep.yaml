@@ -23,7 +23,8 @@ world_model:
     members: 3
   params:
     hidden_sizes: [64, 64]
-    epochs: 3
+    max_steps: 150
+    eval_every: 50
 
 sampler:
   plugin: dr

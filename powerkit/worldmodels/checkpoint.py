@@ -20,8 +20,12 @@ def save_ensemble(run_dir: Path, ensemble: TrainedEnsemble) -> None:
         "member": ensemble.member.to_json(),
         "members": ensemble.members,
         "history": ensemble.history,
+        "training": ensemble.training,
+        "metrics": ensemble.metrics,
         "holdout_members": ensemble.holdout_members,
         "holdout_history": ensemble.holdout_history,
+        "holdout_training": ensemble.holdout_training,
+        "holdout_metrics": ensemble.holdout_metrics,
     })
 
 
@@ -35,10 +39,14 @@ def load_ensemble(run_dir: Path, world_model: EnsembleWorldModel) -> TrainedEnse
                             "world_models entry in stages.json to retrain") from exc
     members = int(meta["members"])
     params = load_checkpoint(run_dir / "ensemble.msgpack", world_model.restore_target(member, members))
-    ensemble = TrainedEnsemble(member, params, members, meta["history"])
+    if "metrics" not in meta:
+        raise PowerkitError(f"{meta_path}: written by an older powerkit (no per-split metrics); delete the "
+                            "run's world_models entry in stages.json to retrain")
+    ensemble = TrainedEnsemble(member, params, members, meta["history"], meta["training"], meta["metrics"])
     k = int(meta.get("holdout_members", 0))
     if k:
         ensemble.holdout_params = load_checkpoint(run_dir / "ensemble_holdout.msgpack",
                                                   world_model.restore_target(member, k))
         ensemble.holdout_history = meta["holdout_history"]
+        ensemble.holdout_training, ensemble.holdout_metrics = meta["holdout_training"], meta["holdout_metrics"]
     return ensemble

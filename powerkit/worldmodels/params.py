@@ -2,27 +2,58 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from powerkit.config import Params
 
 
 class EnsembleTrainingParams(Params):
     """What every ensemble trained by ``worldmodels/train.py`` takes: a plugin's world model
-    subclasses this and adds its architecture's own keys."""
+    subclasses this and adds its architecture's own keys.
 
-    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
+    Each member trains until its validation loss stops improving (Algorithm 1, line 6:
+    "until convergence"): the loss on the validation split is measured every ``eval_every``
+    steps, and a member stops after ``patience`` measurements without a relative improvement
+    of ``min_improvement``; it keeps its best-validation parameters. ``max_steps`` is a cap
+    that should not be what stops a member: results.json records, per member, the steps
+    taken and whether patience or the cap stopped it.
+    """
+
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate at the start (decayed by a cosine over max_steps).")
+    lr_final_fraction: float = Field(
+        0.1, ge=0, le=1, description="The cosine schedule ends at lr × this at max_steps.")
     batch_size: int = Field(256, ge=1, description="Minibatch size per member.")
-    epochs: int = Field(8, ge=1, description="Passes over the training split; each member has its own order.")
-    val_fraction: float = Field(0.1, gt=0, lt=1, description="Held out for validation loss.")
+    max_steps: int = Field(
+        100_000, ge=1, description="Cap on each member's gradient steps, checked at each validation "
+        "measurement (training ends at the first one at or past it); patience should stop members first, "
+        "and results.json says which stopped each.")
+    patience: int = Field(
+        5, ge=1, description="Validation measurements without improvement after which a member stops.")
+    eval_every: int = Field(
+        500, ge=1, description="Gradient steps between validation measurements, rounded to whole epochs "
+        "of the training split (at least one epoch).")
+    min_improvement: float = Field(
+        1e-3, ge=0, lt=1, description="A validation loss counts as an improvement when it is below the "
+        "best so far × (1 - this).")
+    val_fraction: float = Field(
+        0.1, gt=0, lt=1, description="Fraction of the episodes held out for validation (split by episode, "
+        "so neighbouring steps of one episode never sit on both sides).")
     feed: Literal["auto", "device", "host"] = Field(
         "auto", description="Where minibatches come from: device: the split's frames sit on the device "
-        "and an epoch is one program; host: frames stay in host memory and each minibatch is gathered "
-        "there and sent (datasets larger than the device's memory, e.g. pixels); auto: host when the "
-        "frames exceed 1 GiB and the member has no encode step.",
+        "and an evaluation interval is one program; host: frames stay in host memory and each minibatch "
+        "is gathered there and sent (datasets larger than the device's memory, e.g. pixels); auto: host "
+        "when the frames exceed 1 GiB and the member has no encode step.",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _epochs_were_replaced(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "epochs" in data:
+            raise ValueError("epochs: world models now train until their validation loss stops improving; "
+                             "remove epochs and set patience / max_steps / eval_every instead")
+        return data
 
 
 class MLPWorldModelParams(EnsembleTrainingParams):

@@ -9,6 +9,7 @@ frames are stored once (uint8 for pixels), never expanded into per-row copies.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple
 
@@ -77,12 +78,18 @@ def training_rows(member: WorldModelMember, params: Any, data: Transitions) -> D
 @dataclass
 class TrainedEnsemble:
     member: WorldModelMember
-    params: Any  # the members' params stacked along a leading axis
+    params: Any  # the members' params stacked along a leading axis (each its best-validation ones)
     members: int
-    history: list[dict] = field(default_factory=list)  # per epoch: train/val loss per member
+    history: list[dict] = field(default_factory=list)  # per measurement: step, losses per member
+    # Per member: steps trained, the step of the kept params, why it stopped, diverged.
+    training: dict[str, list] = field(default_factory=dict)
+    # The kept params measured on whole splits: {split: {metric: per member}} (``split_metrics``).
+    metrics: dict[str, dict] = field(default_factory=dict)
     # Hold-out members: trained on the validation split with their own keys, never trained in.
     holdout_params: Any | None = None
     holdout_history: list[dict] = field(default_factory=list)
+    holdout_training: dict[str, list] = field(default_factory=dict)
+    holdout_metrics: dict[str, dict] = field(default_factory=dict)
 
     @property
     def holdout_members(self) -> int:
@@ -90,20 +97,32 @@ class TrainedEnsemble:
 
     @property
     def train_loss(self) -> list[float]:
-        return self.history[-1]["train_loss"]
+        """Raw-unit MSE of the kept params on the whole training split, per member."""
+        return self.metrics["train"]["mse"]
 
     @property
     def val_loss(self) -> list[float]:
-        return self.history[-1]["val_loss"]
+        """Raw-unit MSE of the kept params on the whole validation split, per member."""
+        return self.metrics["val"]["mse"]
 
 
 def split_dataset(data: Transitions, val_fraction: float, key: jax.Array) -> tuple[Transitions, Transitions]:
+    """Validation rows are whole episodes (the paper's held-out sequences): episodes in a
+    random order are held out until they hold ``val_fraction`` of the rows, so no episode
+    has rows on both sides."""
     n = len(data)
     n_val = max(1, int(round(n * val_fraction)))
     if n - n_val < 1:
         raise PowerkitError(f"world_model: {n} transitions are too few to split off {val_fraction:.0%} for validation")
-    perm = np.asarray(jax.random.permutation(key, n))
-    return data.rows(perm[n_val:]), data.rows(perm[:n_val])
+    episodes, row_episode, counts = np.unique(data.episode_id, return_inverse=True, return_counts=True)
+    order = np.asarray(jax.random.permutation(key, len(episodes)))
+    # Held out: the episodes up to the one that crosses n_val rows, in the random order.
+    held = order[: int(np.searchsorted(np.cumsum(counts[order]), n_val)) + 1]
+    is_val = np.isin(row_episode, held)
+    if is_val.all():
+        raise PowerkitError(f"world_model: the dataset's {len(episodes)} episode(s) are too few to hold "
+                            f"{val_fraction:.0%} of the rows out for validation and train on the rest")
+    return data.rows(np.flatnonzero(~is_val)), data.rows(np.flatnonzero(is_val))
 
 
 # Frames above this size stay in host memory and minibatches are fed one by one
@@ -187,18 +206,18 @@ def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch
 
 
 def make_eval(member: WorldModelMember) -> Callable:
-    """Reported loss of every member on the whole of ``data``: ``[M]``."""
+    """The training objective of every member on the whole of ``data``: ``[M]``."""
 
     def evaluate(params, data: DeviceRows | EncodedRows):
         batch = data.all()
-        return jax.vmap(lambda p: member.loss(p, batch)[1])(params)
+        return jax.vmap(lambda p: member.loss(p, batch)[0])(params)
 
     return evaluate
 
 
 def make_host_eval(member: WorldModelMember, chunk: int = 4096) -> Callable:
     """``make_eval`` over a split in host memory, ``chunk`` rows at a time (row-weighted mean)."""
-    loss = jax.jit(lambda params, batch: jax.vmap(lambda p: member.loss(p, batch)[1])(params))
+    loss = jax.jit(lambda params, batch: jax.vmap(lambda p: member.loss(p, batch)[0])(params))
 
     def evaluate(params, data: HostRows):
         total, rows = 0.0, 0
@@ -226,6 +245,94 @@ def member_keys_for(key: jax.Array, members: int) -> tuple[jax.Array, jax.Array]
     return both[:, 0], both[:, 1]
 
 
+def lr_schedule(cfg: EnsembleTrainingParams) -> optax.Schedule:
+    """Cosine from ``lr`` to ``lr × lr_final_fraction`` over ``max_steps`` (then flat)."""
+    return optax.cosine_decay_schedule(cfg.lr, decay_steps=cfg.max_steps, alpha=cfg.lr_final_fraction)
+
+
+@dataclass
+class StoppingRule:
+    """Per-member early stopping on the validation objective (host-side bookkeeping).
+
+    A member stops after ``patience`` measurements without a relative improvement of
+    ``min_improvement``; its kept params are those of its best measurement. ``patience=None``
+    never stops early (hold-out members train a fixed number of steps)."""
+
+    members: int
+    patience: int | None
+    min_improvement: float
+    best: np.ndarray = None
+    best_step: np.ndarray = None
+    since_best: np.ndarray = None
+    stopped_at: np.ndarray = None  # 0: still training
+
+    def __post_init__(self):
+        m = self.members
+        self.best, self.best_step = np.full(m, np.inf), np.zeros(m, np.int64)
+        self.since_best, self.stopped_at = np.zeros(m, np.int64), np.zeros(m, np.int64)
+
+    def observe(self, step: int, val: np.ndarray) -> np.ndarray:
+        """Record one measurement; returns the members whose kept params become the current ones."""
+        active = self.stopped_at == 0
+        improved = active & (val < self.best * (1 - self.min_improvement))
+        self.best = np.where(improved, val, self.best)
+        self.best_step = np.where(improved, step, self.best_step)
+        self.since_best = np.where(improved, 0, self.since_best + active)
+        if self.patience is not None:
+            self.stopped_at = np.where(active & (self.since_best >= self.patience), step, self.stopped_at)
+        return improved
+
+    @property
+    def all_stopped(self) -> bool:
+        return bool((self.stopped_at > 0).all())
+
+    def summary(self, step: int) -> dict[str, list]:
+        """Per member: steps trained, the step of the kept params, and what stopped it."""
+        by_patience = self.stopped_at > 0
+        return {"steps": np.where(by_patience, self.stopped_at, step).tolist(),
+                "best_step": self.best_step.tolist(),
+                "stop_reason": ["patience" if p else ("steps" if self.patience is None else "cap")
+                                for p in by_patience]}
+
+
+def _select(mask: np.ndarray, new: Any, old: Any) -> Any:
+    """Per member: ``new``'s params where ``mask``, else ``old``'s."""
+    mask = jnp.asarray(mask)
+    return jax.tree.map(lambda n, o: jnp.where(mask.reshape(-1, *([1] * (n.ndim - 1))), n, o), new, old)
+
+
+def make_segment(member: WorldModelMember, tx: optax.GradientTransformation, cfg: EnsembleTrainingParams,
+                 train, host: bool) -> tuple[Callable, int, int]:
+    """``segment(params, opt_state, member_keys, first_epoch, data) -> (params, opt_state,
+    mean minibatch objective [M])``: the whole epochs between two validation measurements
+    (one program on the device, or minibatch by minibatch from the host). Returns it, its
+    epochs and its gradient steps."""
+    n_batches = train.size // cfg.batch_size
+    epochs = max(1, round(cfg.eval_every / max(n_batches, 1)))
+    if host:
+        epoch_fn = make_host_epoch(member, tx, cfg.batch_size, train.size)
+
+        def segment(params, opt_state, keys, first_epoch, data):
+            losses = []
+            for e in range(first_epoch, first_epoch + epochs):
+                params, opt_state, loss = epoch_fn(params, opt_state, keys, e, data)
+                losses.append(loss)
+            return params, opt_state, jnp.stack(losses).mean(0)
+
+        return segment, epochs, epochs * n_batches
+    epoch_fn = make_epoch(member, tx, cfg.batch_size, train.size)
+
+    def device_segment(params, opt_state, keys, first_epoch, data):
+        def body(carry, e):
+            params, opt_state, loss = epoch_fn(*carry, keys, e, data)
+            return (params, opt_state), loss
+
+        (params, opt_state), losses = jax.lax.scan(body, (params, opt_state), first_epoch + jnp.arange(epochs))
+        return params, opt_state, losses.mean(0)
+
+    return jax.jit(device_segment), epochs, epochs * n_batches
+
+
 def train_members(
     member: WorldModelMember,
     cfg: EnsembleTrainingParams,
@@ -234,37 +341,104 @@ def train_members(
     example: Batch,
     init_keys: jax.Array,
     data_keys: jax.Array,
-    on_epoch: Callable[[int, dict], None] | None = None,
-):
-    """Train ``len(init_keys)`` members together; returns stacked params and per-epoch history."""
-    tx = optax.adam(cfg.lr)
+    on_eval: Callable[[int, dict], None] | None = None,
+    fixed_steps: int | None = None,
+) -> tuple[Any, list[dict], dict[str, list]]:
+    """Train ``len(init_keys)`` members together until each stops by patience (or the cap);
+    ``fixed_steps``: exactly that many steps (whole epochs), no early stopping, final params.
+    Returns the kept params (stacked), the history of measurements, and per member the
+    steps, the kept params' step and the stop reason (``StoppingRule.summary``)."""
+    tx = optax.adam(lr_schedule(cfg))
     params = init_ensemble(member, init_keys, example)
     opt_state = jax.vmap(tx.init)(params)
-    if feeds_from_host(member, cfg.feed, train_data):
+    host = feeds_from_host(member, cfg.feed, train_data)
+    if host:
         if getattr(member, "encode", None) is not None:
             raise PowerkitError("world_model.params.feed: host feeds raw rows, but this member trains on "
                                 "rows it encodes on the device; use feed: device")
         train, val = HostRows(train_data), HostRows(val_data)
-        epoch_fn, eval_fn = make_host_epoch(member, tx, cfg.batch_size, train.size), make_host_eval(member)
+        eval_fn = make_host_eval(member)
     else:
         # ``encode`` sees one member's params: what it reads (fixed statistics) is the same in all.
         first = jax.tree.map(lambda x: x[0], params)
         train, val = training_rows(member, first, train_data), training_rows(member, first, val_data)
-        epoch_fn = jax.jit(make_epoch(member, tx, cfg.batch_size, train.size))
         eval_fn = jax.jit(make_eval(member))
-    history = []
-    for e in range(cfg.epochs):
-        params, opt_state, train_loss = epoch_fn(params, opt_state, data_keys, e, train)
-        val_loss = eval_fn(params, val)
-        train_loss, val_loss = np.asarray(train_loss), np.asarray(val_loss)
+    _check_batches(cfg.batch_size, train.size)
+    # A fixed number of steps is one segment of the whole epochs nearest to it.
+    seg_cfg = cfg if fixed_steps is None else cfg.model_copy(update={"eval_every": max(1, fixed_steps)})
+    segment, epochs, steps_per_segment = make_segment(member, tx, seg_cfg, train, host)
+    cap = cfg.max_steps if fixed_steps is None else steps_per_segment
+    rule = StoppingRule(len(init_keys), None if fixed_steps is not None else cfg.patience, cfg.min_improvement)
+    kept, history, step, epoch = params, [], 0, 0
+    while step < cap and not rule.all_stopped:
+        params, opt_state, train_loss = segment(params, opt_state, data_keys, epoch, train)
+        epoch, step = epoch + epochs, step + steps_per_segment
+        val_loss = np.asarray(eval_fn(params, val))
+        train_loss = np.asarray(train_loss)
         if not (np.isfinite(train_loss).all() and np.isfinite(val_loss).all()):
-            raise PowerkitError(f"world_model: loss became non-finite in epoch {e + 1}; "
+            raise PowerkitError(f"world_model: loss became non-finite after {step} steps; "
                                 "try a lower world_model.params.lr")
-        row = {"epoch": e + 1, "train_loss": train_loss.tolist(), "val_loss": val_loss.tolist()}
+        kept = _select(rule.observe(step, val_loss) if fixed_steps is None else np.ones(len(val_loss), bool),
+                       params, kept)
+        row = {"step": step, "train_minibatch_loss": train_loss.tolist(), "val_loss": val_loss.tolist()}
         history.append(row)
-        if on_epoch is not None:
-            on_epoch(e, row)
-    return params, history
+        if on_eval is not None:
+            on_eval(min(step, cap) - 1, row)
+    return kept, history, rule.summary(step)
+
+
+def split_metrics(member: WorldModelMember, params: Any, data: Transitions, target_var: np.ndarray,
+                  chunk: int = 8192) -> dict[str, Any]:
+    """Errors of every member's ``apply`` on the whole of ``data``, in the env's own units.
+
+    Per member: ``mse`` (mean over rows and the dimensions of [next_obs, reward]),
+    ``half_mse`` (½·MSE: ``mean(optax.l2_loss)``, the paper prototype's convention),
+    ``normalised_mse`` (each dimension's MSE over its variance on the training split, mean
+    over dimensions that vary), and both per dimension (vector observations)."""
+    @jax.jit
+    def sq_err_sums(params, batch):
+        def one(p):
+            next_obs, reward, _ = member.apply(p, batch.obs, batch.action)
+            err = jnp.concatenate([(next_obs - batch.next_obs).reshape(len(reward), -1),
+                                   (reward - batch.reward)[:, None]], axis=1)
+            return (err.astype(jnp.float32) ** 2).sum(0)
+        return jax.vmap(one)(params)
+
+    total = 0.0
+    for start in range(0, len(data), chunk):
+        batch = data.batch(np.arange(start, min(start + chunk, len(data))))
+        batch = Batch(jnp.asarray(batch.obs, jnp.float32), batch.action, batch.reward,
+                      jnp.asarray(batch.next_obs, jnp.float32))
+        total = total + np.asarray(sq_err_sums(params, batch), np.float64)
+    per_dim = total / len(data)  # [M, D]
+    varies = target_var > 1e-12
+    normalised = np.where(varies, per_dim / np.where(varies, target_var, 1.0), np.nan)
+    out = {"mse": per_dim.mean(1).tolist(), "half_mse": (0.5 * per_dim.mean(1)).tolist(),
+           "normalised_mse": np.nanmean(normalised, 1).tolist() if varies.any() else [float("nan")] * len(per_dim)}
+    if len(member.obs_shape) == 1:
+        out["mse_per_dim"] = per_dim.tolist()
+        out["normalised_mse_per_dim"] = [[None if np.isnan(v) else float(v) for v in row] for row in normalised]
+    return out
+
+
+def target_variance(data: Transitions, chunk: int = 65536) -> np.ndarray:
+    """Per dimension of [next_obs - obs, reward] (reward last): variance over ``data``."""
+    n, s, s2 = 0, 0.0, 0.0
+    for start in range(0, len(data), chunk):
+        b = data.batch(np.arange(start, min(start + chunk, len(data))))
+        y = np.concatenate([(np.asarray(b.next_obs, np.float64) - np.asarray(b.obs, np.float64)).reshape(len(b.reward), -1),
+                            np.asarray(b.reward, np.float64)[:, None]], axis=1)
+        n, s, s2 = n + len(y), s + y.sum(0), s2 + (y**2).sum(0)
+    mean = s / n
+    return np.maximum(s2 / n - mean**2, 0.0)
+
+
+DIVERGED_FACTOR = 10.0  # a member whose validation loss ends this far above the median diverged
+
+
+def flag_diverged(val_loss: list[float]) -> list[bool]:
+    val = np.asarray(val_loss, np.float64)
+    return (val > DIVERGED_FACTOR * np.median(val)).tolist()
 
 
 def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ensemble, ctx,
@@ -276,23 +450,34 @@ def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ens
     example = train_data.batch(np.arange(len(train_data)))  # what members fit fixed statistics on
     k_main, k_holdout = jax.random.split(k_members)
     init_keys, data_keys = member_keys_for(k_main, ensemble.members)
-    stacked, history = train_members(
+    stacked, history, training = train_members(
         member, params, train_data, val_data, example, init_keys, data_keys,
-        on_epoch=ctx.progress_callback("world_model", params.epochs))
-    result = TrainedEnsemble(member, stacked, ensemble.members, history)
+        on_eval=ctx.progress_callback("world_model", params.max_steps))
+    var = target_variance(train_data)
+    metrics = {"train": split_metrics(member, stacked, train_data, var),
+               "val": split_metrics(member, stacked, val_data, var)}
+    training["diverged"] = flag_diverged(metrics["val"]["normalised_mse"])
+    if any(training["diverged"]):
+        warnings.warn(f"world_model: members {np.flatnonzero(training['diverged']).tolist()} diverged (validation "
+                      f"loss above {DIVERGED_FACTOR:g}x the members' median); results.json flags them", stacklevel=2)
+    result = TrainedEnsemble(member, stacked, ensemble.members, history, training, metrics)
     if ensemble.holdout:
         # As in the paper (§4.3): hold-out members learn from the split the others never saw,
-        # so their dynamics are an independent check; their "validation" is the training split.
+        # so their dynamics are an independent check. They are reference models, tuned on
+        # nothing: as many gradient steps as the median training member's kept params had.
         if len(val_data) < params.batch_size:
             raise PowerkitError(
                 f"world_model.ensemble.holdout: the held-out split has {len(val_data)} transitions, fewer than "
                 f"batch_size {params.batch_size}; raise val_fraction or lower batch_size"
             )
+        steps = int(np.median(training["best_step"]))
         h_init, h_data = member_keys_for(k_holdout, ensemble.holdout)
-        result.holdout_params, result.holdout_history = train_members(
+        result.holdout_params, result.holdout_history, result.holdout_training = train_members(
             member, params, val_data, train_data, example, h_init, h_data,
-            on_epoch=ctx.progress_callback("world_model_holdout", params.epochs),
+            on_eval=ctx.progress_callback("world_model_holdout", steps), fixed_steps=steps,
         )
+        result.holdout_metrics = {"val": split_metrics(member, result.holdout_params, val_data, var),
+                                  "train": split_metrics(member, result.holdout_params, train_data, var)}
     return result
 
 

@@ -16,7 +16,7 @@ from powerkit.worldmodels.params import EnsembleTrainingParams
 
 class LinearWorldModelParams(EnsembleTrainingParams):
     lr: float = Field(1e-2, gt=0, description="Adam learning rate.")
-    epochs: int = Field(5, ge=1, description="Passes over the training split.")
+    max_steps: int = Field(5_000, ge=1, description="Cap on each member's gradient steps (a linear fit converges fast).")
 
 
 @dataclass(frozen=True)
