@@ -98,6 +98,10 @@ class WorldModelStage(StageSpec):
     """The world-model stage also sets the ensemble, which the framework (not the plugin) owns."""
 
     ensemble: EnsembleSpec = Field(default_factory=EnsembleSpec)
+    project_observations: bool = Field(
+        True, description="Clip predicted observations to the observation space's finite bounds and keep "
+        "known (cos, sin) pairs on the unit circle (Acrobot, Pendulum), as the real env does.",
+    )
 
 
 class EvaluateStage(StageSpec):
@@ -143,7 +147,9 @@ class Manifest(BaseModel):
     sweep: dict[str, list[Any]] | None = Field(
         None, description="A grid over override keys, e.g. {sampler.plugin: [wm, dr], "
         "dataset.params.ratio: [5, 100]}: `powerkit run` runs every cell, one run directory each, "
-        "reusing cached stages whose inputs are identical.",
+        "reusing cached stages whose inputs are identical. `include:` adds cells beyond the grid: a "
+        "list of sub-grids, e.g. [{seed: 1, dataset.params.ratio: [1, 5]}], each crossing its keys' "
+        "values (a scalar is one value) with every grid key it does not name.",
     )
 
     @field_validator("name", mode="before")
@@ -167,7 +173,16 @@ class Manifest(BaseModel):
         for key, values in (value or {}).items():
             if not values:
                 raise ValueError(f"{key}: give at least one value")
-            if key.split(".")[0] in ("sweep", "name"):
+            if key == "include":  # sub-grids: {key: value or [values]} each
+                for j, entry in enumerate(values):
+                    if not isinstance(entry, dict) or not entry:
+                        raise ValueError(f"include[{j}]: expected a mapping of override keys to values")
+                    for k, v in entry.items():
+                        if str(k).split(".")[0] in _UNSWEEPABLE:
+                            raise ValueError(f"include[{j}].{k}: cannot be swept")
+                        if v == []:
+                            raise ValueError(f"include[{j}].{k}: give at least one value")
+            elif key.split(".")[0] in _UNSWEEPABLE:
                 raise ValueError(f"{key}: cannot be swept")
         return value
 
@@ -184,6 +199,9 @@ class Manifest(BaseModel):
                              "available with several seeds yet: use seeds: 1, or holdout: 0"))
         return problems
 
+
+# Top-level keys a sweep cannot set: the manifest's name is the study's, and a cell has no sweep.
+_UNSWEEPABLE = ("sweep", "name")
 
 # Manifest stage -> registry kind. The same today; kept apart so a stage can be renamed.
 STAGE_KINDS: dict[str, str] = {
@@ -395,59 +413,138 @@ def check_manifest(
 ) -> ManifestCheck:
     """Validate every sweep cell of a manifest file and collect its problems and warnings,
     positioned; never raises :class:`ManifestError` (``powerkit validate`` is built on it)."""
-    import itertools
-
     path = Path(path)
     origin = _Origin(str(path))
     try:
         cfg = _read_yaml(path)
         origin.read(path, overrides)
         cfg = _apply_overrides(cfg, overrides)
-        grid = _sweep_grid(cfg)
+        grid, includes = _sweep_grid(cfg)
     except ManifestError as e:
         return ManifestCheck(str(path), [], origin.place_all(e.records))
     base = cfg.copy()
     if "sweep" in base:
         base.pop("sweep")
     names = _short_names(list(grid))
+    # A key only include entries name: its short name among all keys, the grid's ids unchanged.
+    extra = [k for sub in includes for k in sub if k not in grid]
+    names.update({k: v for k, v in _short_names(list(grid) + extra).items() if k not in names})
     cells: list[SweepCell] = []
     outcomes: list[tuple[str, dict[str, Any], list[Problem]]] = []
-    for combo in itertools.product(*(list(enumerate(v)) for v in grid.values())) if grid else [()]:
-        values = {key: value for key, (_, value) in zip(grid, combo)}
+    made: dict[str, str] = {}  # cell id -> its resolved manifest ("" where it failed)
+    repeats: dict[int | None, list[str]] = {}  # cells that repeat an earlier one, by include entry
+    for values, written, entry in _sweep_cells(grid, includes):
         cell_id = ",".join(f"{names[k]}={_id_value(v)}" for k, v in values.items())
-        # A swept value is written in the sweep section, as item i of its key's list.
-        here = origin.with_sweep([(_key_loc(key), ("sweep", key, i)) for key, (i, _) in zip(grid, combo)])
+        if cell_id in made:
+            repeats.setdefault(entry, []).append(cell_id)
+            continue
+        here = origin.with_sweep(written)
         cell_cfg = base.copy()
         for key, value in values.items():
             OmegaConf.update(cell_cfg, key, value, merge=False)
         try:
             resolved = validate_manifest(_resolve(cell_cfg), registry=registry, source=path)
         except ManifestError as e:
+            made[cell_id] = ""
             outcomes.append((cell_id, values, here.place_all(e.records)))
+            continue
+        text = resolved.to_yaml()
+        same = next((other for other, t in made.items() if t == text), None)
+        made[cell_id] = text
+        if same is not None and entry is not None:  # e.g. {seed: 0} where the manifest's seed is 0
+            repeats.setdefault(entry, []).append(f"{cell_id} (the same manifest as {same})")
             continue
         warnings = here.place_all(resolved.warning_records)
         cells.append(SweepCell(cell_id, values, _with_warnings(resolved, warnings)))
         outcomes.append((cell_id, values, warnings))
-    problems = _merge_cells(outcomes)
+    # Two cells in one run directory: an error at the include entry (or the grid) that repeats.
+    entry_problems = [
+        Problem(f"the grid has cell {ids[0]} twice: a value is listed twice", path="sweep", loc=("sweep",))
+        if entry is None else
+        Problem(f"adds {len(ids)} cell(s) the sweep already has: {', '.join(ids)}",
+                path=f"sweep.include[{entry}]", loc=("sweep", "include", entry))
+        for entry, ids in repeats.items()]
+    problems = _merge_cells(outcomes) + origin.place_all(entry_problems)
+    problems.sort(key=lambda p: p.severity != "error")
     failed = any(p.severity == "error" for p in problems)
     return ManifestCheck(str(path), [] if failed else cells, problems, len(outcomes))
 
 
-def _sweep_grid(cfg: DictConfig) -> dict[str, list[Any]]:
+# A sweep axis: its values, each with where it is written in the sweep section.
+_Axis = list[tuple[Any, Loc]]
+
+
+def _sweep_grid(cfg: DictConfig) -> tuple[dict[str, list[Any]], list[dict[str, _Axis]]]:
+    """The grid (key -> values) and each ``include`` entry's own axes, checked."""
     if cfg.get("sweep") is None:
-        return {}
+        return {}, []
     sweep = _resolve(OmegaConf.create({"sweep": cfg.sweep}))["sweep"]
     if not isinstance(sweep, dict):
         raise ManifestError(Problem("expected a mapping of override keys to non-empty lists, "
                                     "e.g. {sampler.plugin: [wm, dr], dataset.params.ratio: [5, 100]}",
                                     path="sweep", loc=("sweep",)))
+    has_include, include = "include" in sweep, sweep.pop("include", None)
     problems = [Problem("cannot be swept", path=f"sweep.{k}", loc=("sweep", k), anchor="key")
-                for k in sweep if str(k).split(".")[0] in ("sweep", "name")]
+                for k in sweep if str(k).split(".")[0] in _UNSWEEPABLE]
     problems += [Problem("expected a non-empty list of values, e.g. [wm, dr]", path=f"sweep.{k}",
                          loc=("sweep", k)) for k, v in sweep.items() if not (isinstance(v, list) and v)]
+    includes: list[dict[str, _Axis]] = []
+    if has_include:
+        if not (isinstance(include, list) and include):
+            problems.append(Problem("expected a non-empty list of cells to add, e.g. "
+                                    "[{seed: 1, dataset.params.ratio: [1, 5]}]",
+                                    path="sweep.include", loc=("sweep", "include")))
+        elif not sweep:
+            problems.append(Problem("adds cells to a grid, and the sweep has none: give the grid's keys "
+                                    "beside it (a list of values each)", path="sweep.include",
+                                    loc=("sweep", "include"), anchor="key"))
+        else:
+            for j, entry in enumerate(include):
+                axes, entry_problems = _include_axes(j, entry)
+                problems += entry_problems
+                includes.append(axes)
     if problems:
         raise ManifestError(problems)
-    return {str(k): v for k, v in sweep.items()}
+    return {str(k): v for k, v in sweep.items()}, includes
+
+
+def _include_axes(j: int, entry: Any) -> tuple[dict[str, _Axis], list[Problem]]:
+    """An include entry's keys as axes: a list is its values, anything else one value."""
+    at = ("sweep", "include", j)
+    if not (isinstance(entry, dict) and entry):
+        return {}, [Problem("expected a mapping of override keys to a value or a list of values, "
+                            "e.g. {seed: 1, dataset.params.ratio: [1, 5]}", path=f"sweep.include[{j}]", loc=at)]
+    axes: dict[str, _Axis] = {}
+    problems = []
+    for k, v in entry.items():
+        key, path = str(k), f"sweep.include[{j}].{k}"
+        if key.split(".")[0] in _UNSWEEPABLE:
+            problems.append(Problem("cannot be swept", path=path, loc=at + (key,), anchor="key"))
+        elif v == []:
+            problems.append(Problem("expected a value or a non-empty list of values, e.g. 1 or [1, 5]",
+                                    path=path, loc=at + (key,)))
+        elif isinstance(v, list):
+            axes[key] = [(x, at + (key, i)) for i, x in enumerate(v)]
+        else:
+            axes[key] = [(v, at + (key,))]
+    return axes, problems
+
+
+def _sweep_cells(grid: dict[str, list[Any]], includes: list[dict[str, _Axis]]
+                 ) -> list[tuple[dict[str, Any], list[tuple[Loc, Loc]], int | None]]:
+    """Every cell: the grid's, then each include entry's (its axes replacing the grid's, in the
+    grid's key order, its own keys after them), as ``(values, [(key, where written)], entry)``;
+    no sweep is one cell without values."""
+    import itertools
+
+    axes = {k: [(v, ("sweep", k, i)) for i, v in enumerate(vs)] for k, vs in grid.items()}
+    cells = []
+    for entry, sub in [(None, {})] + list(enumerate(includes)):
+        these = {**axes, **sub}  # an updated key keeps its place: ids read like the grid's
+        for combo in itertools.product(*these.values()):
+            values = {k: v for k, (v, _) in zip(these, combo)}
+            cells.append((values, [(_key_loc(k), loc) for k, (_, loc) in zip(these, combo)], entry))
+    return cells
 
 
 def _merge_cells(outcomes: list[tuple[str, dict[str, Any], list[Problem]]]) -> list[Problem]:

@@ -83,11 +83,13 @@ def run_pipeline(
     out: Path | None = None,
     show_progress: bool = True,
     cache: Path | None = DEFAULT_CACHE,
+    sweep: dict[str, Any] | None = None,
 ) -> Path:
     """Run the stages ``resolved``'s agent needs and return the run directory.
 
     ``cache`` is the stage cache's folder (None disables it): a dataset or ensemble made
-    from identical inputs by an earlier run is reused instead of recomputed.
+    from identical inputs by an earlier run is reused instead of recomputed. ``sweep``: the
+    sweep cell's values (override key -> value), recorded in ``results.json`` for reports.
     """
     from powerkit.xla import configure_xla
 
@@ -109,7 +111,7 @@ def run_pipeline(
         for stage in stages:
             stage_ctx = dataclasses.replace(ctx, key=jax.random.fold_in(root_key, STAGE_ORDER.index(stage.name)))
             artifacts[stage.name] = run_stage(stage, stage_ctx, artifacts, keys, record, stage_cache)
-    results = assemble_results(resolved, stages, artifacts, record)
+    results = assemble_results(resolved, stages, artifacts, record, sweep)
     write_json(run_dir / "results.json", results)
     evaluation = results["eval"]
     seeds_text = f" × {evaluation['seeds']} seeds" if evaluation.get("seeds", 1) > 1 else ""
@@ -143,9 +145,11 @@ def run_stage(stage: Stage, ctx: StageContext, artifacts: dict[str, Any], keys: 
 
 
 def assemble_results(resolved: ResolvedManifest, stages: list[Stage], artifacts: dict[str, Any],
-                     record: StageRecord) -> dict:
+                     record: StageRecord, sweep: dict[str, Any] | None = None) -> dict:
     """``results.json``: each stage's own sections, and the run's timings."""
-    results: dict[str, Any] = {"name": resolved.manifest.name, "seed": resolved.manifest.seed}
+    # ``sweep``: what tells this cell from the others ({} outside a sweep), for reports to group by.
+    results: dict[str, Any] = {"name": resolved.manifest.name, "seed": resolved.manifest.seed,
+                               "sweep": dict(sweep or {})}
     for stage in stages:
         results.update(stage.results(artifacts[stage.name], artifacts))
     ran = [stage.name for stage in stages if record.done(stage.name)]

@@ -1,12 +1,17 @@
 """`powerkit report`: the tables and plots of a study, from its runs' ``results.json``.
 
 Everything is read from ``results.json`` files (nothing is recomputed), grouped by env,
-sampler and data ratio. Runs of the same cell are pooled: their per-seed returns are
-aggregated together with rliable. Sections:
+sampler, data ratio and any other sweep value (``results.json``'s ``sweep``), so cells of
+an ``agent.params.lr`` sweep are rows of their own, not seeds of one. Runs of one row are
+pooled: their per-seed returns are aggregated together with rliable. Runs of a row with
+different top-level seeds are draws (own dataset, ensemble and agents): each draw is
+also aggregated on its own. Sections:
 
-- real-env return vs data ratio per sampler, IQM with 95% bootstrap CIs (the paper's Fig. 5);
+- real-env return vs data ratio per sampler, IQM with 95% bootstrap CIs (the paper's Fig. 5),
+  greedy; the mean return with sampled actions beside it; each draw where there are several;
 - learning curves: real-env and in-model return during training;
-- world-model train/validation L2 loss, mean and median over members, per ratio (Table 3);
+- world-model train/validation MSE (and ½·MSE), mean and median over members, steps trained and
+  why training stopped, per ratio (Table 3);
 - the exploitation gap: in-model return minus real-env return during training, a single
   model (``wm``) against the ensemble samplers (Fig. 3).
 """
@@ -60,27 +65,53 @@ def _run_entry(path: Path) -> dict[str, Any]:
         raise PowerkitError(f"{path}: not a powerkit results.json (no {e} where one is expected)") from e
 
 
+# Sweep keys the report's own columns already show (sampler, % data) or that tell draws
+# apart (the top-level seed): every other sweep value makes a row of its own.
+_SHOWN_KEYS = ("sampler.plugin", "dataset.params.ratio", "seed")
+
+
 def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
     # Sections a run's stages did not produce are absent (an offline agent has no world
-    # models); only the evaluation is required.
+    # models); only the evaluation is required. Fields later versions added (sweep, sampled
+    # returns) are optional, so older runs still report.
     ev, wm, agent = r["eval"], r.get("world_models") or {}, r.get("agent") or {}
     seeds = ev.get("seed_return_means") or [ev["return_mean"]]
+    sampled = ev.get("seed_return_means_sampled")
+    sweep = dict(r.get("sweep") or {})
     return {
         "run_dir": str(path.parent),
         "name": r["name"],
+        "seed": int(r.get("seed", 0)),
+        "sweep": {k: v for k, v in sweep.items() if k not in _SHOWN_KEYS},
         "env": r.get("env") or ev.get("env"),
         # A run without a sampler (bc, online PPO) is labelled by its agent.
         "sampler": agent.get("sampler") or agent.get("plugin") or "agent",
         "ratio": float((r.get("dataset") or {}).get("ratio", 100)),
         "transitions": (r.get("dataset") or {}).get("transitions"),
         "seed_return_means": [float(x) for x in seeds],
+        "seed_return_means_sampled": None if sampled is None else [float(x) for x in sampled],
         "random_return_mean": ev["random_return_mean"],
-        "train_loss": wm.get("train_loss", []),
-        "val_loss": wm.get("val_loss", []),
+        # Per-member MSE on each split (train_loss / val_loss in older results.json).
+        "train_loss": wm.get("train_mse", wm.get("train_loss", [])),
+        "val_loss": wm.get("val_mse", wm.get("val_loss", [])),
+        "val_half_mse": wm.get("val_half_mse"),  # the paper prototype's ½·MSE (newer results.json)
+        "wm_steps": wm.get("steps"), "wm_stop_reason": wm.get("stop_reason"), "wm_diverged": wm.get("diverged"),
         "curve": agent.get("curve", {}),
         "exploitation_gap": _gap(agent.get("curve", {})),
         "aggregate": ev.get("aggregate"),
     }
+
+
+def _values_key(values: dict[str, Any]) -> str:
+    """A hashable, ordered key of sweep values (which may be lists or mappings)."""
+    return json.dumps(values, sort_keys=True, default=str)
+
+
+def _aggregate(runs: list[dict], aggregate_seeds) -> dict:
+    """rliable over every seed of ``runs``; one run's own aggregate where it is the only one."""
+    if len(runs) == 1 and runs[0]["aggregate"]:
+        return runs[0]["aggregate"]
+    return aggregate_seeds(np.asarray([s for r in runs for s in r["seed_return_means"]]))
 
 
 def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
@@ -93,51 +124,82 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
             entries.append(_run_entry(path))
         except PowerkitError as e:  # a foreign or damaged file must not hide the other runs
             skipped.append(str(e))
+    # A row: one env, sampler, ratio and set of other sweep values; its runs' top-level seeds
+    # are draws (own dataset, ensemble and agents), pooled in the row and also shown apart.
     cells: dict[tuple, list[dict]] = {}
     for e in entries:
-        cells.setdefault((e["env"], e["sampler"], e["ratio"]), []).append(e)
+        cells.setdefault((e["env"], e["sampler"], e["ratio"], _values_key(e["sweep"])), []).append(e)
 
     returns, warnings = [], []
-    for (env, sampler, ratio), runs in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])):
+    for (env, sampler, ratio, values), runs in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1], kv[0][3] != "{}", kv[0][3])):
         seeds = [s for r in runs for s in r["seed_return_means"]]
-        agg = runs[0]["aggregate"] if len(runs) == 1 and runs[0]["aggregate"] else aggregate_seeds(np.asarray(seeds))
+        agg = _aggregate(runs, aggregate_seeds)
+        by_draw: dict[int, list[dict]] = {}
+        for r in runs:
+            by_draw.setdefault(r["seed"], []).append(r)
+        draws = []
+        for seed, draw_runs in sorted(by_draw.items()):
+            draw_agg = agg if len(by_draw) == 1 else _aggregate(draw_runs, aggregate_seeds)
+            draw_seeds = [s for r in draw_runs for s in r["seed_return_means"]]
+            draws.append({"seed": seed, "runs": [r["run_dir"] for r in draw_runs], "seeds": len(draw_seeds),
+                          "seed_return_means": draw_seeds, "iqm": draw_agg["iqm"], "mean": draw_agg["mean"],
+                          "median": draw_agg["median"]})
+        # Sampled-action returns only where every run has them (older runs do not).
+        sampled = None if any(r["seed_return_means_sampled"] is None for r in runs) else \
+            [s for r in runs for s in r["seed_return_means_sampled"]]
         gaps = [r["exploitation_gap"] for r in runs if r["exploitation_gap"] is not None]
         names = sorted({r["name"] for r in runs})
+        label = f"{env} / {sampler} / {ratio:g}%" + "".join(f" / {k}={v}" for k, v in runs[0]["sweep"].items())
         if len(names) > 1:  # pooled as seeds of one cell, though they came from different manifests
-            warnings.append(f"{env} / {sampler} / {ratio:g}% pools runs of {len(names)} manifests "
+            warnings.append(f"{label} pools runs of {len(names)} manifests "
                             f"({', '.join(names)}); report them from separate directories if they differ "
                             "in more than the seed")
         returns.append({
-            "env": env, "sampler": sampler, "ratio": ratio, "transitions": runs[0]["transitions"],
-            "manifests": names,
+            "env": env, "sampler": sampler, "ratio": ratio, "sweep": runs[0]["sweep"],
+            "transitions": runs[0]["transitions"], "manifests": names,
             "runs": [r["run_dir"] for r in runs], "seeds": len(seeds), "seed_return_means": seeds,
-            "iqm": agg["iqm"], "mean": agg["mean"], "median": agg["median"],
+            "iqm": agg["iqm"], "mean": agg["mean"], "median": agg["median"], "draws": draws,
+            "seed_return_means_sampled": sampled,
+            "return_mean_sampled": None if not sampled else float(np.mean(sampled)),
             "random_return_mean": float(np.mean([r["random_return_mean"] for r in runs])),
             "exploitation_gap": float(np.mean(gaps)) if gaps else None,
         })
 
     world_models = []
     seen = set()
-    for e in sorted(entries, key=lambda e: (e["env"], e["ratio"])):
-        key = (e["env"], e["ratio"])
-        if key in seen or not e["val_loss"]:  # samplers of one ratio share the (cached) ensemble
+    for e in sorted(entries, key=lambda e: (e["env"], e["ratio"], e["seed"], _values_key(e["sweep"]))):
+        # Samplers (and agent settings) of one ratio share the (cached) ensemble; a draw or a
+        # swept world-model or dataset setting makes another.
+        made_by = {k: v for k, v in e["sweep"].items() if k.split(".")[0] in ("world_model", "dataset")}
+        key = (e["env"], e["ratio"], e["seed"], _values_key(made_by))
+        if key in seen or not e["val_loss"]:
             continue
         seen.add(key)
         tl, vl = np.asarray(e["train_loss"], np.float64), np.asarray(e["val_loss"], np.float64)
         world_models.append({
-            "env": e["env"], "ratio": e["ratio"], "transitions": e["transitions"], "members": len(tl),
+            "env": e["env"], "ratio": e["ratio"], "seed": e["seed"], "sweep": made_by,
+            "transitions": e["transitions"], "members": len(tl),
             "train_loss_mean": float(tl.mean()), "train_loss_median": float(np.median(tl)),
             "val_loss_mean": float(vl.mean()), "val_loss_median": float(np.median(vl)),
+            "val_half_mse_mean": None if e["val_half_mse"] is None else float(np.mean(e["val_half_mse"])),
+            "steps_median": None if e["wm_steps"] is None else float(np.median(e["wm_steps"])),
+            "stop_reasons": None if e["wm_stop_reason"] is None else
+            {r: e["wm_stop_reason"].count(r) for r in dict.fromkeys(e["wm_stop_reason"])},
+            "diverged": None if e["wm_diverged"] is None else int(sum(e["wm_diverged"])),
         })
 
-    curves = [{"env": e["env"], "sampler": e["sampler"], "ratio": e["ratio"], "run_dir": e["run_dir"],
-               **{k: e["curve"].get(k) for k in ("env_steps", "in_model_return", "real_return")}}
+    curves = [{"env": e["env"], "sampler": e["sampler"], "ratio": e["ratio"], "sweep": e["sweep"], "seed": e["seed"],
+               "run_dir": e["run_dir"], **{k: e["curve"].get(k) for k in ("env_steps", "in_model_return", "real_return")}}
               for e in entries]
     return {"runs": len(entries), "returns": returns, "world_models": world_models, "curves": curves,
             "skipped": skipped, "warnings": warnings}
 
 
 # --- markdown and plots ---------------------------------------------------------------
+
+
+def _fmt3(x: float | int | None, spec: str = ".3g") -> str:
+    return "–" if x is None else format(x, spec)
 
 
 def _fmt(x: float | None) -> str:
@@ -154,6 +216,27 @@ def _safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
+def _sweep_text(report: dict):
+    """``fn(values) -> "lr=0.001, members=5"``: sweep values by the short names cell ids use."""
+    from powerkit.manifest import _short_names
+
+    keys = list(dict.fromkeys(k for section in ("returns", "world_models", "curves")
+                              for row in report.get(section, []) for k in row.get("sweep") or {}))
+    names = _short_names(keys)
+
+    def text(values: dict | None) -> str:
+        return ", ".join(f"{names.get(k, k)}={v if isinstance(v, str) else json.dumps(v)}"
+                         for k, v in (values or {}).items())
+
+    return text
+
+
+def _series(row: dict, sweep_text) -> str:
+    """A plot line's label: the sampler, and the sweep values that set its row apart."""
+    values = sweep_text(row.get("sweep"))
+    return f"{row['sampler']} ({values})" if values else row["sampler"]
+
+
 def _save(plt, fig, out: Path, name: str) -> str:
     fig.tight_layout()
     fig.savefig(out / name, dpi=100)
@@ -161,14 +244,15 @@ def _save(plt, fig, out: Path, name: str) -> str:
     return name
 
 
-def _vs_ratio(plt, out: Path, rows: list[dict], value, title: str, ylabel: str, name: str,
+def _vs_ratio(plt, out: Path, rows: list[dict], value, title: str, ylabel: str, name: str, label,
               band=None, zero_line: bool = False) -> str:
-    """One line per sampler of ``value(row)`` against the data ratio (log axis)."""
+    """One line per sampler (and other sweep values) of ``value(row)`` against the data ratio (log axis)."""
     fig, ax = plt.subplots(figsize=(6, 4))
-    for sampler in sorted({r["sampler"] for r in rows}):
-        pts = sorted((r for r in rows if r["sampler"] == sampler), key=lambda r: r["ratio"])
+    for series in sorted({label(r) for r in rows}):
+        pts = sorted((r for r in rows if label(r) == series), key=lambda r: r["ratio"])
         x = [p["ratio"] for p in pts]
-        ax.plot(x, [value(p) for p in pts], marker="o", label=sampler, lw=2.5 if sampler == SINGLE_MODEL else 1.5)
+        ax.plot(x, [value(p) for p in pts], marker="o", label=series,
+                lw=2.5 if pts[0]["sampler"] == SINGLE_MODEL else 1.5)
         if band is not None:
             low, high = zip(*(band(p) for p in pts))
             ax.fill_between(x, low, high, alpha=0.2)
@@ -189,6 +273,11 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    sweep_text = _sweep_text(report)
+
+    def label(row: dict) -> str:
+        return _series(row, sweep_text)
+
     made: dict[str, list[str]] = {}
     envs = sorted({r["env"] for r in report["returns"]})
     for env in envs:
@@ -199,25 +288,27 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
         # (Figure 3's single model vs ensemble).
         if len(ratios) > 1:
             files.append(_vs_ratio(plt, out, rows, lambda r: r["iqm"]["point"], f"{env}",
-                                   "real-env return (IQM, 95% CI)", f"return_vs_ratio_{_safe(env)}.png",
+                                   "real-env return (IQM, 95% CI)", f"return_vs_ratio_{_safe(env)}.png", label,
                                    band=lambda r: (r["iqm"]["ci_low"], r["iqm"]["ci_high"])))
         gaps = [r for r in rows if r["exploitation_gap"] is not None]
         if gaps:
             files.append(_vs_ratio(plt, out, gaps, lambda r: r["exploitation_gap"], f"{env}: exploitation gap",
-                                   "in-model minus real-env return", f"exploitation_gap_{_safe(env)}.png",
+                                   "in-model minus real-env return", f"exploitation_gap_{_safe(env)}.png", label,
                                    zero_line=True))
         # Learning curves, one panel per ratio: real (solid) and in-model (dashed) return.
         curves = [c for c in report["curves"] if c["env"] == env and c.get("env_steps")]
+        draws = len({c.get("seed", 0) for c in curves}) > 1
         if curves:
             fig, axes = plt.subplots(1, len(ratios), figsize=(4.5 * len(ratios), 3.6), squeeze=False)
             for ax, ratio in zip(axes[0], ratios):
-                for i, c in enumerate(sorted((c for c in curves if c["ratio"] == ratio), key=lambda c: c["sampler"])):
-                    color = f"C{i}"
+                ordered = sorted((c for c in curves if c["ratio"] == ratio), key=lambda c: (label(c), c.get("seed", 0)))
+                for i, c in enumerate(ordered):
+                    color, name = f"C{i}", label(c) + (f" seed {c.get('seed', 0)}" if draws else "")
                     if c.get("real_return"):
-                        ax.plot(c["env_steps"], c["real_return"], color=color, label=f"{c['sampler']} real")
+                        ax.plot(c["env_steps"], c["real_return"], color=color, label=f"{name} real")
                     if c.get("in_model_return"):
                         ax.plot(c["env_steps"], c["in_model_return"], color=color, ls="--",
-                                label=f"{c['sampler']} in-model")
+                                label=f"{name} in-model")
                 ax.set_title(f"{env}, {ratio:g}% of data")
                 ax.set_xlabel("env steps (in the world models)")
                 ax.set_ylabel("return")
@@ -227,37 +318,79 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
 
 
 def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
+    sweep_text = _sweep_text(report)
+    rows = report["returns"]
+    # Optional columns, only where a study has them: other sweep values, several draws.
+    swept = any(r.get("sweep") for r in rows)
+    drawn = [r for r in rows if len(r.get("draws") or []) > 1]
+
+    def cols(r: dict) -> str:
+        return f"{r['env']} | {r['sampler']} | " + (f"{sweep_text(r.get('sweep')) or '–'} | " if swept else "")
+
     lines = ["# powerkit report", "", f"{report['runs']} run(s). Returns are real-env returns of the trained agents "
-             "(per seed: the mean over its evaluation episodes), aggregated over seeds with rliable: "
-             "IQM, mean and median with 95% stratified-bootstrap confidence intervals.", ""]
+             "acting greedily (per seed: the mean over its evaluation episodes), aggregated over seeds with rliable: "
+             "IQM, mean and median with 95% stratified-bootstrap confidence intervals. *sampled*: the mean return "
+             "of the same agents sampling their actions, on as many episodes.", ""]
     notes = [f"Skipped: {reason}" for reason in report.get("skipped", [])]
     notes += [f"Warning: {warning}" for warning in report.get("warnings", [])]
     lines += [f"- {note}" for note in notes] + ([""] if notes else [])
+    head = "| env | sampler | " + ("sweep | " if swept else "")
+    rule = "|---|---|" + ("---|" if swept else "")
     lines += ["## Real-env return", "",
-              "| env | sampler | % data | transitions | seeds | IQM [95% CI] | mean [95% CI] | median | random |",
-              "|---|---|---:|---:|---:|---|---|---:|---:|"]
-    for r in report["returns"]:
-        lines.append(f"| {r['env']} | {r['sampler']} | {r['ratio']:g} | {r['transitions']} | {r['seeds']} | "
-                     f"{_ci(r['iqm'])} | {_ci(r['mean'])} | {_fmt(r['median']['point'])} | "
-                     f"{_fmt(r['random_return_mean'])} |")
+              head + "% data | transitions | seeds | " + ("draws | " if drawn else "")
+              + "IQM [95% CI] | mean [95% CI] | median | sampled | random |",
+              rule + "---:|---:|---:|" + ("---:|" if drawn else "") + "---|---|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {cols(r)}{r['ratio']:g} | {r['transitions']} | {r['seeds']} | "
+                     + (f"{len(r.get('draws') or [])} | " if drawn else "")
+                     + f"{_ci(r['iqm'])} | {_ci(r['mean'])} | {_fmt(r['median']['point'])} | "
+                     f"{_fmt(r.get('return_mean_sampled'))} | {_fmt(r['random_return_mean'])} |")
+    if drawn:
+        lines += ["", "## Draws", "",
+                  "Rows with more than one top-level `seed`: each seed is a draw (its own dataset, world-model "
+                  "ensemble and agents). Each draw's IQM is over its agents' seed means; *pooled* aggregates "
+                  "every agent of every draw as one set of runs (the row above).", "",
+                  head + "% data | draw (seed) | seeds | IQM [95% CI] | mean [95% CI] |",
+                  rule + "---:|---|---:|---|---|"]
+        for r in drawn:
+            for d in r["draws"]:
+                lines.append(f"| {cols(r)}{r['ratio']:g} | {d['seed']} | {d['seeds']} | "
+                             f"{_ci(d['iqm'])} | {_ci(d['mean'])} |")
+            lines.append(f"| {cols(r)}{r['ratio']:g} | pooled | {r['seeds']} | {_ci(r['iqm'])} | {_ci(r['mean'])} |")
     for env, files in plots.items():
         for f in files:
             lines += ["", f"![{f}]({f})"]
+    wms = report["world_models"]
+    wm_swept = any(w.get("sweep") for w in wms)
+    wm_drawn = len({w.get("seed", 0) for w in wms}) > 1
     lines += ["", "## World models (L2 loss over members)", "",
-              "| env | % data | transitions | members | train mean | train median | val mean | val median |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for w in report["world_models"]:
-        lines.append(f"| {w['env']} | {w['ratio']:g} | {w['transitions']} | {w['members']} | "
+              "MSE over [next_obs, reward] in the env's units, of each member's kept (best-validation) "
+              "params on the whole split; ½·MSE is the paper prototype's `mean(optax.l2_loss)`. Steps: "
+              "the median member's gradient steps; stopped: by patience or by the step cap.", "",
+              "| env | % data | " + ("sweep | " if wm_swept else "") + ("draw (seed) | " if wm_drawn else "")
+              + "transitions | members | train MSE mean | train MSE median | val MSE mean | val MSE median "
+              "| val ½·MSE mean | steps | stopped | diverged |",
+              "|---|---:|" + ("---|" if wm_swept else "") + ("---:|" if wm_drawn else "")
+              + "---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+    for w in wms:
+        stops = ", ".join(f"{n} {r}" for r, n in (w.get("stop_reasons") or {}).items()) or "–"
+        lines.append(f"| {w['env']} | {w['ratio']:g} | " + (f"{sweep_text(w.get('sweep')) or '–'} | " if wm_swept else "")
+                     + (f"{w.get('seed', 0)} | " if wm_drawn else "")
+                     + f"{w['transitions']} | {w['members']} | "
                      f"{w['train_loss_mean']:.3g} | {w['train_loss_median']:.3g} | "
-                     f"{w['val_loss_mean']:.3g} | {w['val_loss_median']:.3g} |")
+                     f"{w['val_loss_mean']:.3g} | {w['val_loss_median']:.3g} | {_fmt3(w.get('val_half_mse_mean'))} | "
+                     f"{_fmt3(w.get('steps_median'), '.0f')} | {stops} | {_fmt3(w.get('diverged'), 'd')} |")
     lines += ["", "## Exploitation gap", "",
               "In-model return (training episodes) minus real-env return (evaluation episodes after each "
               "chunk), averaged over the second half of training. A single world model (`wm`) is "
               "exploitable where an ensemble is not: its gap should be the larger.", "",
-              "| env | % data | sampler | gap | IQM real return |", "|---|---:|---|---:|---:|"]
-    for r in sorted(report["returns"], key=lambda r: (r["env"], r["ratio"], r["sampler"] != SINGLE_MODEL, r["sampler"])):
-        lines.append(f"| {r['env']} | {r['ratio']:g} | {r['sampler']} | {_fmt(r['exploitation_gap'])} | "
-                     f"{_fmt(r['iqm']['point'])} |")
+              "| env | % data | sampler | " + ("sweep | " if swept else "") + "gap | IQM real return |",
+              "|---|---:|---|" + ("---|" if swept else "") + "---:|---:|"]
+    for r in sorted(rows, key=lambda r: (r["env"], r["ratio"], r["sampler"] != SINGLE_MODEL, r["sampler"],
+                                         sweep_text(r.get("sweep")))):
+        lines.append(f"| {r['env']} | {r['ratio']:g} | {r['sampler']} | "
+                     + (f"{sweep_text(r.get('sweep')) or '–'} | " if swept else "")
+                     + f"{_fmt(r['exploitation_gap'])} | {_fmt(r['iqm']['point'])} |")
     return "\n".join(lines) + "\n"
 
 

@@ -108,7 +108,7 @@ def execute(plan: RunPlan, cache: Path | None) -> Outcome:
         if len(plan.runs) > 1:
             console.rule(label)
         try:
-            finished.append(run_pipeline(run.resolved, out=run.run_dir, cache=cache))
+            finished.append(run_pipeline(run.resolved, out=run.run_dir, cache=cache, sweep=run.values))
         except PowerkitError as e:
             if plan.single:
                 raise

@@ -18,7 +18,7 @@ VALID = """\
 name: tiny-cartpole
 env: {plugin: gymnax, params: {env_id: CartPole-v1}}
 dataset: {plugin: curated, params: {transitions: 2000}}
-world_model: {plugin: mlp, params: {epochs: 1}, ensemble: {members: 3}}
+world_model: {plugin: mlp, params: {max_steps: 20}, ensemble: {members: 3}}
 sampler: {plugin: dr}
 agent: {plugin: ppo_rnn, params: {total_timesteps: 1000}}
 evaluate: {plugin: real_env, params: {episodes: 5}}
@@ -35,7 +35,7 @@ def good(tmp_path):
 @pytest.fixture
 def bad(tmp_path):
     path = tmp_path / "bad.yaml"
-    path.write_text(VALID.replace("plugin: dr", "plugin: plr_v9").replace("epochs: 1", "epocs: 1"))
+    path.write_text(VALID.replace("plugin: dr", "plugin: plr_v9").replace("max_steps: 20", "max_stesp: 20"))
     return str(path)
 
 
@@ -52,7 +52,7 @@ def test_validate_reports_every_problem_and_exits_2(good, bad, capsys):
     # Each problem as compilers print them: FILE:LINE:COLUMN: PATH: MESSAGE.
     assert err.splitlines() == [
         f"{bad}: 2 problem(s)",
-        f"{bad}:4:37: world_model.params.epocs: unknown field (did you mean 'epochs'?)",
+        f"{bad}:4:37: world_model.params.max_stesp: unknown field (did you mean 'max_steps'?)",
         f"{bad}:5:19: sampler.plugin: unknown sampler 'plr_v9' (available: {', '.join(get_registry().names('sampler'))})",
     ]
 
@@ -115,10 +115,10 @@ def test_validate_json_format(good, bad, warns, capsys):
         {"file": bad, "ok": False, "cells": 1, "errors": 2, "warnings": 0},
         {"file": warns, "ok": True, "cells": 1, "errors": 0, "warnings": 2},
     ]
-    epocs, plugin, wm, sampler = report["problems"]
-    assert epocs == {
-        "file": bad, "line": 4, "column": 37, "path": "world_model.params.epocs",
-        "message": "unknown field (did you mean 'epochs'?)", "severity": "error",
+    max_stesp, plugin, wm, sampler = report["problems"]
+    assert max_stesp == {
+        "file": bad, "line": 4, "column": 37, "path": "world_model.params.max_stesp",
+        "message": "unknown field (did you mean 'max_steps'?)", "severity": "error",
         "override": None, "cell": None,
     }
     assert (plugin["line"], plugin["column"], plugin["path"], plugin["severity"]) == (5, 19, "sampler.plugin", "error")
@@ -147,7 +147,7 @@ def test_validate_github_format(good, bad, warns, capsys):
     assert err == ""
     lines = out.splitlines()
     esc = bad.replace(":", "%3A").replace(",", "%2C")  # a property value escapes : and ,
-    assert f"::error file={esc},line=4,col=37::world_model.params.epocs: unknown field (did you mean 'epochs'?)" in lines
+    assert f"::error file={esc},line=4,col=37::world_model.params.max_stesp: unknown field (did you mean 'max_steps'?)" in lines
     assert any(line.startswith(f"::error file={esc},line=5,col=19::sampler.plugin: unknown sampler 'plr_v9'")
                for line in lines)
     # An override's problem is an annotation on the file, without a line.
@@ -215,7 +215,7 @@ def fake_pipeline(monkeypatch, tmp_path):
     """Stands in for powerkit.pipeline (JAX work, tested elsewhere); records its calls."""
     calls = []
 
-    def run_pipeline(resolved, out=None, cache=None):
+    def run_pipeline(resolved, out=None, cache=None, sweep=None):
         calls.append((resolved, out, cache))
         if resolved.manifest.seed == 13:
             raise PowerkitError("dataset file missing.npz not found")
@@ -251,7 +251,7 @@ def test_run_with_an_invalid_manifest_exits_2_without_running(bad, good, tmp_pat
     assert main(["run", bad, "seed=1"]) == 2
     err = capsys.readouterr().err
     assert f"{bad}: 2 problem(s)" in err
-    assert f"{bad}:4:37: world_model.params.epocs: unknown field" in err.splitlines()[1]  # as validate prints it
+    assert f"{bad}:4:37: world_model.params.max_stesp: unknown field" in err.splitlines()[1]  # as validate prints it
     assert fake_pipeline == []
     # A study of several manifests reports every bad one, as validate does.
     assert main(["run", bad, good, str(bad2), "--dry-run"]) == 2

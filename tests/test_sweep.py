@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from powerkit.cli import main
-from powerkit.manifest import ManifestError, load_sweep
+from powerkit.manifest import ManifestError, check_manifest, load_sweep
 
 SWEEP = Path(__file__).parent.parent / "experiments" / "tiny" / "sweep.yaml"
 CELLS = ["sampler=wm,ratio=20", "sampler=wm,ratio=100", "sampler=dr,ratio=20", "sampler=dr,ratio=100"]
@@ -76,6 +76,75 @@ def test_a_bad_swept_value_is_positioned_in_the_sweep_section_and_names_its_cell
     assert (p.path, p.message, p.line, p.column) == ("sweep.name", "cannot be swept", text.count("\n") + 1, 3)
 
 
+def with_include(tmp_path: Path, entries: str) -> tuple[Path, str]:
+    text = SWEEP.read_text() + "  include:\n" + entries
+    path = tmp_path / "sweep.yaml"
+    path.write_text(text)
+    return path, text
+
+
+def test_include_adds_sub_grids_after_the_grid(tmp_path):
+    path, _ = with_include(tmp_path, "    - {seed: 1, dataset.params.ratio: [20]}\n"
+                                     "    - {agent.params.lr: [1e-3, 3e-4], sampler.plugin: dr}\n")
+    cells = load_sweep(path)
+    # An entry's keys take its values (a scalar is one value), every other grid key all the
+    # grid's; ids keep the grid's key order and append the entry's own keys.
+    assert [c.id for c in cells] == CELLS + [
+        "sampler=wm,ratio=20,seed=1", "sampler=dr,ratio=20,seed=1",
+        "sampler=dr,ratio=20,lr=0.001", "sampler=dr,ratio=20,lr=0.0003",
+        "sampler=dr,ratio=100,lr=0.001", "sampler=dr,ratio=100,lr=0.0003"]
+    drawn = cells[4]
+    assert drawn.values == {"sampler.plugin": "wm", "dataset.params.ratio": 20, "seed": 1}
+    assert drawn.resolved.manifest.seed == 1 and "sweep" not in drawn.resolved.data
+    assert cells[0].resolved.manifest.seed == 0
+    assert cells[8].resolved.params_of("agent").lr == pytest.approx(1e-3)
+    assert cells[8].resolved.params_of("dataset").ratio == 100
+
+
+def test_bad_include_entries_are_positioned_and_validate_names_them(tmp_path, capsys):
+    # A bad value: at the value in the entry, with the cells that have it.
+    path, text = with_include(tmp_path, "    - {seed: 1, dataset.params.ratio: [20, 101]}\n")
+    with pytest.raises(ManifestError) as e:
+        load_sweep(path)
+    line, column = line_of(text, "101")
+    assert [(p.cell_id, p.path, p.line, p.column) for p in e.value.records] == [
+        ("sampler=wm,ratio=101,seed=1", "dataset.params.ratio", line, column),
+        ("sampler=dr,ratio=101,seed=1", "dataset.params.ratio", line, column)]
+    # An unknown key is the cell's usual unknown field, at the entry's value.
+    path, text = with_include(tmp_path, "    - {agent.params.lrr: 0.1}\n")
+    with pytest.raises(ManifestError) as e:
+        load_sweep(path)
+    line, column = line_of(text, "0.1}")
+    assert {(p.message, p.line, p.column) for p in e.value.records} == {
+        ("unknown field (did you mean 'lr'?)", line, column)}
+    assert [p.cell_id for p in e.value.records] == [c + ",lrr=0.1" for c in CELLS]
+    # A cell the grid already has, a non-mapping, an empty list: each at its entry.
+    path, text = with_include(tmp_path, "    - {dataset.params.ratio: 100}\n")
+    [p] = check_manifest(path).problems
+    assert (p.path, p.line, p.column) == ("sweep.include[0]", *line_of(text, "{dataset.params.ratio: 100}"))
+    assert p.message == "adds 2 cell(s) the sweep already has: sampler=wm,ratio=100, sampler=dr,ratio=100"
+    path, text = with_include(tmp_path, "    - {seed: 0}\n")  # the manifest's own seed: the same runs
+    [p] = check_manifest(path).problems
+    assert p.path == "sweep.include[0]" and "sampler=wm,ratio=20,seed=0 (the same manifest as sampler=wm,ratio=20)" in p.message
+    path, text = with_include(tmp_path, "    - 3\n    - {seed: []}\n")
+    assert main(["validate", str(path)]) == 2
+    out = "".join(capsys.readouterr())
+    line, column = line_of(text, "- 3\n")
+    assert f"{path}:{line}:{column + 2}: sweep.include[0]: expected a mapping of override keys to a value" in out
+    line, column = line_of(text, "[]}")
+    assert f"{path}:{line}:{column}: sweep.include[1].seed: expected a value or a non-empty list of values" in out
+    path, text = with_include(tmp_path, "    - {name: other}\n")
+    [p] = check_manifest(path).problems
+    assert (p.path, p.message, p.line) == ("sweep.include[0].name", "cannot be swept", line_of(text, "name: other")[0])
+
+
+def test_a_value_listed_twice_in_the_grid_is_refused(tmp_path):
+    path = tmp_path / "sweep.yaml"
+    path.write_text(SWEEP.read_text().replace("sampler.plugin: [wm, dr]", "sampler.plugin: [wm, wm]"))
+    [p] = check_manifest(path).problems
+    assert p.path == "sweep" and p.message == "the grid has cell sampler=wm,ratio=20 twice: a value is listed twice"
+
+
 def test_dry_run_lists_the_cells_and_runs_nothing(tmp_path, capsys):
     assert main(["run", str(SWEEP), "--dry-run", "--out", str(tmp_path / "s")]) == 0
     out = capsys.readouterr().out
@@ -108,6 +177,7 @@ def test_every_cell_has_its_run_directory(sweep_run):
         sampler, ratio = cell.split(",")
         assert r["agent"]["sampler"] == sampler.split("=")[1]
         assert r["dataset"]["ratio"] == float(ratio.split("=")[1])
+        assert r["sweep"] == {"sampler.plugin": sampler.split("=")[1], "dataset.params.ratio": int(ratio.split("=")[1])}
 
 
 def test_expensive_stages_are_made_once_and_reused(sweep_run):
@@ -120,10 +190,12 @@ def test_expensive_stages_are_made_once_and_reused(sweep_run):
 
 def test_ratio_subsamples_the_world_models_training_data(sweep_run):
     r20, r100 = results(sweep_run / CELLS[0]), results(sweep_run / CELLS[1])
-    assert r20["dataset"]["full_transitions"] == r100["dataset"]["full_transitions"] == 10000
-    assert r20["dataset"]["transitions"] == 2000 and r100["dataset"]["transitions"] == 10000
-    # Less data, a worse model: the sparse ensemble's validation loss is the higher.
-    assert r20["world_models"]["val_loss_mean"] > r100["world_models"]["val_loss_mean"]
+    full = r20["dataset"]["full_transitions"]
+    assert full == r100["dataset"]["full_transitions"] >= 10000  # whole episodes: at least those asked for
+    assert r20["dataset"]["transitions"] == round(0.2 * full) and r100["dataset"]["transitions"] == full
+    # The ensembles train on their subsample: under the same step cap and eval interval, whole
+    # epochs of a smaller training split end at other steps (a shared split would not).
+    assert r20["world_models"]["steps"] != r100["world_models"]["steps"]
 
 
 def test_seeds_are_independent_agents_aggregated_with_rliable(sweep_run):
@@ -139,6 +211,14 @@ def test_seeds_are_independent_agents_aggregated_with_rliable(sweep_run):
     assert agg["median"]["point"] == pytest.approx(np.median(seed_means))
     for m in ("iqm", "mean", "median"):
         assert agg[m]["ci_low"] <= agg[m]["point"] <= agg[m]["ci_high"]
+    # The IQM of every episode pooled is named so, apart from rliable's IQM over seeds.
+    assert ev["return_iqm_over_episodes"] == pytest.approx(stats.trim_mean(np.ravel(ev["returns"]), 0.25))
+    assert "return_iqm" not in ev
+    # The same agents sampling their actions, on as many episodes from the same start states.
+    assert np.shape(ev["returns_sampled"]) == (2, 8)
+    np.testing.assert_allclose(ev["seed_return_means_sampled"], np.mean(ev["returns_sampled"], 1))
+    assert ev["return_mean_sampled"] == pytest.approx(np.mean(ev["returns_sampled"]))
+    assert ev["aggregate_sampled"]["seeds"] == 2 and ev["deterministic"] is True
     curve = results(sweep_run / "sampler=dr,ratio=100")["agent"]["curve"]
     assert len(curve["env_steps"]) == len(curve["real_return"]) == len(curve["in_model_return"]) == 3
     assert len(curve["real_return_per_seed"][0]) == 2
@@ -154,19 +234,21 @@ def test_report_numbers_are_the_runs_results(sweep_run):
         assert row["iqm"] == r["eval"]["aggregate"]["iqm"]
         assert row["seed_return_means"] == r["eval"]["seed_return_means"]
         assert row["transitions"] == r["dataset"]["transitions"]
+        assert row["return_mean_sampled"] == pytest.approx(np.mean(r["eval"]["seed_return_means_sampled"]))
+        assert row["sweep"] == {} and [d["seed"] for d in row["draws"]] == [0]
         curve = r["agent"]["curve"]
         half = len(curve["env_steps"]) // 2
         gap = np.mean(np.subtract(curve["in_model_return"], curve["real_return"])[half:])
         assert row["exploitation_gap"] == pytest.approx(gap)
     wm = {w["ratio"]: w for w in report["world_models"]}
     r20 = results(sweep_run / CELLS[0])["world_models"]
-    assert wm[20.0]["val_loss_mean"] == pytest.approx(r20["val_loss_mean"])
-    assert wm[20.0]["train_loss_median"] == pytest.approx(np.median(r20["train_loss"]))
+    assert wm[20.0]["val_loss_mean"] == pytest.approx(r20["val_mse_mean"])  # per-member MSE on each split
+    assert wm[20.0]["train_loss_median"] == pytest.approx(np.median(r20["train_mse"]))
     md = (sweep_run / "report.md").read_text()
     for name in report["plots"]["CartPole-v1"]:
         assert (sweep_run / name).stat().st_size > 1000 and f"]({name})" in md
     iqm = rows[("dr", 100.0)]["iqm"]["point"]
-    assert f"| CartPole-v1 | dr | 100 | 10000 | 2 | {iqm:.1f} [" in md
+    assert f"| CartPole-v1 | dr | 100 | {rows[('dr', 100.0)]['transitions']} | 2 | {iqm:.1f} [" in md
 
 
 def test_report_json_format_prints_the_same_numbers(sweep_run, capsys):
@@ -222,3 +304,48 @@ def test_report_warns_when_a_cell_pools_runs_of_different_manifests(sweep_run, t
     [row] = json.loads(captured.out)["returns"]
     assert len(row["runs"]) == 2 and row["manifests"] == sorted([other["name"], results(sweep_run / CELLS[0])["name"]])
     assert "pools runs of 2 manifests" in captured.err
+
+
+def write_run(root: Path, name: str, seed: int, sweep: dict | None, seed_means: list[float],
+              sampler: str = "dr", ratio: float = 5.0, sampled: bool = True) -> None:
+    """A minimal results.json; ``sweep=None`` and ``sampled=False`` are an older run's."""
+    ev = {"env": "CartPole-v1", "return_mean": float(np.mean(seed_means)), "random_return_mean": 20.0,
+          "seed_return_means": seed_means}
+    if sampled:
+        ev["seed_return_means_sampled"] = [m - 10.0 for m in seed_means]
+    r = {"name": "study", "seed": seed, "eval": ev, "dataset": {"ratio": ratio, "transitions": 100},
+         "agent": {"sampler": sampler}, "world_models": {"train_loss": [1.0, 2.0], "val_loss": [1.0 + seed, 2.0]}}
+    if sweep is not None:
+        r["sweep"] = sweep
+    (root / name).mkdir(parents=True)
+    (root / name / "results.json").write_text(json.dumps(r))
+
+
+def test_report_rows_are_sweep_values_and_draws_are_shown_apart_and_pooled(tmp_path):
+    from powerkit.evaluate.aggregate import aggregate_seeds
+    from powerkit.report import build_report, render_markdown
+
+    cell = {"sampler.plugin": "dr", "dataset.params.ratio": 5}
+    write_run(tmp_path, "a", 0, cell, [100.0, 120.0, 130.0])
+    write_run(tmp_path, "b", 1, {**cell, "seed": 1}, [200.0, 220.0, 230.0])  # a second draw: pooled with a
+    write_run(tmp_path, "c", 0, {**cell, "agent.params.lr": 0.001}, [10.0, 12.0])  # another setting: its own row
+    write_run(tmp_path, "d", 0, None, [50.0, 60.0], sampler="wm", ratio=20.0, sampled=False)  # an older run
+    report = build_report([tmp_path])
+    plain, lr, old = report["returns"]
+    assert (plain["sweep"], lr["sweep"], old["sweep"]) == ({}, {"agent.params.lr": 0.001}, {})
+    assert lr["seed_return_means"] == [10.0, 12.0] and lr["return_mean_sampled"] == pytest.approx(1.0)
+    assert old["return_mean_sampled"] is None and len(old["draws"]) == 1
+    # Each draw aggregated over its own agents; the row pools every agent of every draw.
+    assert [(d["seed"], d["seeds"]) for d in plain["draws"]] == [(0, 3), (1, 3)]
+    assert plain["draws"][1]["iqm"] == aggregate_seeds(np.array([200.0, 220.0, 230.0]))["iqm"]
+    assert plain["seeds"] == 6 and plain["iqm"] == aggregate_seeds(np.array([100.0, 120, 130, 200, 220, 230]))["iqm"]
+    # Each draw has its own ensemble; an agent setting shares the draw's.
+    assert [(w["ratio"], w["seed"]) for w in report["world_models"]] == [(5.0, 0), (5.0, 1), (20.0, 0)]
+    md = render_markdown(report, {})
+    assert "| env | sampler | sweep | % data | transitions | seeds | draws | IQM [95% CI] |" in md
+    assert f"| CartPole-v1 | dr | lr=0.001 | 5 | 100 | 2 | 1 | {lr['iqm']['point']:.1f} [" in md
+    assert "| CartPole-v1 | wm | – | 20 | 100 | 2 | 1 | 55.0 [50.0, 60.0] | 55.0 [50.0, 60.0] | 55.0 | – | 20.0 |" in md
+    draws = md[md.index("## Draws"):md.index("## World models")]
+    assert f"| CartPole-v1 | dr | – | 5 | 1 | 3 | {plain['draws'][1]['iqm']['point']:.1f} [" in draws
+    assert f"| CartPole-v1 | dr | – | 5 | pooled | 6 | {plain['iqm']['point']:.1f} [" in draws
+    assert "lr=0.001" not in draws  # only rows with several draws

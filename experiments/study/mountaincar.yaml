@@ -29,7 +29,7 @@ world_model:
     members: 5
   params:
     hidden_sizes: [200, 200, 200]
-    epochs: 8
+    max_steps: 100000
 
 sampler:
   plugin: dr
@@ -53,3 +53,5 @@ evaluate:
 sweep:
   sampler.plugin: [wm, dr]
   dataset.params.ratio: [1, 5, 100]
+  include:   # a second draw (dataset, ensemble, agents) at the two sparsest ratios
+    - {seed: 1, dataset.params.ratio: [1, 5]}

@@ -28,8 +28,15 @@ def aggregate_seeds(seed_returns: np.ndarray, reps: int = 2000, seed: int = 0) -
         # seeds of one task the median is over runs.
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x), np.median(x)])
 
-    np.random.seed(seed)  # rliable's bootstrap draws from numpy's global generator
-    point, interval = rly.get_interval_estimates({"run": scores}, estimates, reps=reps)
+    # rliable's bootstrap draws its indices from numpy's global generator whatever its
+    # random_state says (StratifiedBootstrap.update_indices calls np.random.choice), so the
+    # global state is seeded for the draws and the caller's state put back afterwards.
+    caller_state = np.random.get_state()
+    try:
+        np.random.seed(seed)
+        point, interval = rly.get_interval_estimates({"run": scores}, estimates, reps=reps)
+    finally:
+        np.random.set_state(caller_state)
     out: dict = {
         name: {"point": float(point["run"][i]), "ci_low": float(interval["run"][0, i]),
                "ci_high": float(interval["run"][1, i])}

@@ -1,5 +1,6 @@
 """Evaluation in the *real* env: many episodes vmapped in one program, the trained agent
-against a uniformly random policy on the same start states."""
+acting greedily and sampling its actions, against a uniformly random policy, all on the
+same start states."""
 
 from __future__ import annotations
 
@@ -30,19 +31,29 @@ def make_real_env_evaluator(real_env, policy: Policy, episodes: int, determinist
 
 def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> dict:
     """The `evaluate: real_env` stage: each seed's agent zero-shot in the real env on
-    ``params.episodes`` episodes, a random policy on the same start states, and the seeds'
-    mean returns aggregated with rliable."""
+    ``params.episodes`` episodes acting greedily (``params.deterministic``) and as many again
+    sampling its actions, a random policy on the same start states, and the seeds' mean
+    returns aggregated with rliable.
+
+    ``return_*`` fields are the greedy evaluation's (the policy's mode; sampled with
+    ``deterministic: false``), ``*_sampled`` the sampled-action one's. ``return_iqm_over_episodes``
+    pools every episode of every seed: not rliable's IQM over seeds, which is ``aggregate``."""
     from powerkit.evaluate.aggregate import aggregate_seeds, iqm
 
     env = ctx.env
     k_eval = ctx.key
-    evaluate = make_real_env_evaluator(env, agent.policy, params.episodes, params.deterministic, agent.seeds)
-    returns, lengths = (np.asarray(x) for x in jax.device_get(evaluate(agent.params, k_eval)))
-    # Same key: the random policy faces the same start states.
+
+    def play(deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+        evaluate = make_real_env_evaluator(env, agent.policy, params.episodes, deterministic, agent.seeds)
+        return tuple(np.asarray(x) for x in jax.device_get(evaluate(agent.params, k_eval)))
+
+    # One key for all three: the same start states, so greedy, sampled and random pair up.
+    returns, lengths = play(params.deterministic)
+    sampled, sampled_lengths = (returns, lengths) if not params.deterministic else play(False)
     rand = jax.jit(lambda key: real_env_episodes(env, RandomPolicy(env.action_spec), None, key,
                                                  params.episodes, False))
     random_returns, _ = jax.device_get(rand(k_eval))
-    seed_means = returns.mean(1)
+    seed_means, sampled_seed_means = returns.mean(1), sampled.mean(1)
     return {
         "env": env.env_id,
         "episodes": params.episodes,
@@ -50,7 +61,7 @@ def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> di
         "deterministic": params.deterministic,
         "return_mean": float(np.mean(returns)),
         "return_std": float(np.std(returns)),
-        "return_iqm": iqm(returns),
+        "return_iqm_over_episodes": iqm(returns),
         "return_min": float(np.min(returns)),
         "return_max": float(np.max(returns)),
         "length_mean": float(np.mean(lengths)),
@@ -58,4 +69,11 @@ def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> di
         "seed_return_means": seed_means.tolist(),
         "aggregate": aggregate_seeds(seed_means),
         "returns": returns.tolist(),
+        "return_mean_sampled": float(np.mean(sampled)),
+        "return_std_sampled": float(np.std(sampled)),
+        "return_iqm_over_episodes_sampled": iqm(sampled),
+        "length_mean_sampled": float(np.mean(sampled_lengths)),
+        "seed_return_means_sampled": sampled_seed_means.tolist(),
+        "aggregate_sampled": aggregate_seeds(sampled_seed_means),
+        "returns_sampled": sampled.tolist(),
     }
