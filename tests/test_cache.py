@@ -73,8 +73,8 @@ def test_the_cache_keys_params_with_their_defaults_filled_in():
         return dataset, WorldModelsStage(resolved).cache_key({"dataset": dataset})
 
     base = keys()
-    assert keys("world_model.params.patience=5") == base  # 5 is the default
-    other = keys("world_model.params.patience=6")
+    assert keys("world_model.params.patience=2500") == base  # 2500 is the default
+    other = keys("world_model.params.patience=2000")
     assert other[0] == base[0] and other[1] != base[1]
     assert keys("world_model.project_observations=false") == base  # how the agent's envs step only
     assert keys("dataset.params.ppo.ent_coef=0.02")[0] != base[0]

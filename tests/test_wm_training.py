@@ -25,7 +25,7 @@ def val_objective(run, params):
 
 def test_stopping_rule_by_hand():
     """StoppingRule: relative improvement, per-member patience, a stopped member's best frozen."""
-    rule = wm_train.StoppingRule(2, patience=2, min_improvement=0.1)
+    rule = wm_train.StoppingRule(2, patience=20, min_improvement=0.1)  # 20 steps: two measurements here
     # An improvement is a value below best × 0.9.
     np.testing.assert_array_equal(rule.observe(10, np.array([1.0, 1.0])), [True, True])
     np.testing.assert_array_equal(rule.observe(20, np.array([0.95, 0.5])), [False, True])  # 0.95 > 0.9
@@ -42,19 +42,19 @@ def test_stopping_rule_by_hand():
 
 def test_members_stop_by_patience_when_the_validation_loss_stalls(small_cartpole_split):
     """A stalled validation loss stops every member by patience, keeping its first measurement."""
-    # A learning rate too small to move the loss: every member stops after `patience` measurements without
-    # improvement, keeping its first measurement's params.
+    # A learning rate too small to move the loss: every member stops `patience` steps (three epochs
+    # here) after its first measurement, keeping that measurement's params.
     from powerkit.envs.spaces import ActionSpec
     from powerkit.worldmodels.mlp import MLPMember
 
     train, val = small_cartpole_split
     member = MLPMember((4,), ActionSpec(discrete=True, size=2), (16,))
+    epoch = len(train) // 256
     cfg = MLPWorldModelParams(hidden_sizes=[16], batch_size=256, lr=1e-9, max_steps=100_000, eval_every=1,
-                              patience=3)
+                              patience=3 * epoch)
     init_keys, data_keys = wm_train.member_keys_for(jax.random.PRNGKey(0), 2)
     _, history, summary = wm_train.train_members(member, cfg, train, val, train.batch(np.arange(len(train))),
                                                  init_keys, data_keys)
-    epoch = len(train) // 256
     assert [r["step"] for r in history] == [epoch, 2 * epoch, 3 * epoch, 4 * epoch]
     assert summary == {"steps": [4 * epoch] * 2, "best_step": [epoch] * 2, "stop_reason": ["patience"] * 2}
 
@@ -140,7 +140,7 @@ def holdout_ensemble(random_cartpole_data, cartpole_env):
 
     data = random_cartpole_data.rows(np.arange(4000))
     params = MLPWorldModelParams(hidden_sizes=[32], batch_size=128, lr=3e-2, lr_final_fraction=1.0, max_steps=2000,
-                                 eval_every=1, patience=2, min_improvement=0.0, val_fraction=0.2)
+                                 eval_every=1, patience=50, min_improvement=0.0, val_fraction=0.2)
     key = jax.random.PRNGKey(5)
     trained = make_mlp_world_model(params).train(StubContext(cartpole_env, key), data,
                                                  EnsembleSpec(members=3, holdout=2))

@@ -15,8 +15,8 @@ class EnsembleTrainingParams(Params):
 
     Each member trains until its validation loss stops improving (Algorithm 1, line 6:
     "until convergence"): the loss on the validation split is measured every ``eval_every``
-    steps, and a member stops after ``patience`` measurements without a relative improvement
-    of ``min_improvement``; it keeps its best-validation parameters. ``max_steps`` is a cap
+    steps, and a member stops once ``patience`` steps have passed without a relative
+    improvement of ``min_improvement``; it keeps its best-validation parameters. ``max_steps`` is a cap
     that should not be what stops a member: results.json records, per member, the steps
     taken and whether patience or the cap stopped it.
     """
@@ -30,9 +30,10 @@ class EnsembleTrainingParams(Params):
         "measurement (training ends at the first one at or past it); patience should stop members first, "
         "and results.json says which stopped each.")
     patience: int = Field(
-        5, ge=1, description="Validation measurements without improvement after which a member stops.")
+        2_500, ge=1, description="Gradient steps without a validation improvement after which a member "
+        "stops (at the first measurement that far past its best).")
     eval_every: int = Field(
-        500, ge=1, description="Gradient steps between validation measurements, rounded to whole epochs "
+        100, ge=1, description="Gradient steps between validation measurements, rounded to whole epochs "
         "of the training split (at least one epoch).")
     min_improvement: float = Field(
         1e-3, ge=0, lt=1, description="A validation loss counts as an improvement when it is below the "

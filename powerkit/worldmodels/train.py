@@ -254,22 +254,22 @@ def lr_schedule(cfg: EnsembleTrainingParams) -> optax.Schedule:
 class StoppingRule:
     """Per-member early stopping on the validation objective (host-side bookkeeping).
 
-    A member stops after ``patience`` measurements without a relative improvement of
-    ``min_improvement``; its kept params are those of its best measurement. ``patience=None``
-    never stops early (hold-out members train a fixed number of steps)."""
+    A member stops at the first measurement ``patience`` or more gradient steps after its
+    best one (an improvement is a relative drop of ``min_improvement``); its kept params are
+    those of its best measurement. ``patience=None`` never stops early (hold-out members
+    train a fixed number of steps)."""
 
     members: int
-    patience: int | None
+    patience: int | None  # gradient steps
     min_improvement: float
     best: np.ndarray = None
     best_step: np.ndarray = None
-    since_best: np.ndarray = None
     stopped_at: np.ndarray = None  # 0: still training
 
     def __post_init__(self):
         m = self.members
         self.best, self.best_step = np.full(m, np.inf), np.zeros(m, np.int64)
-        self.since_best, self.stopped_at = np.zeros(m, np.int64), np.zeros(m, np.int64)
+        self.stopped_at = np.zeros(m, np.int64)
 
     def observe(self, step: int, val: np.ndarray) -> np.ndarray:
         """Record one measurement; returns the members whose kept params become the current ones."""
@@ -277,9 +277,9 @@ class StoppingRule:
         improved = active & (val < self.best * (1 - self.min_improvement))
         self.best = np.where(improved, val, self.best)
         self.best_step = np.where(improved, step, self.best_step)
-        self.since_best = np.where(improved, 0, self.since_best + active)
         if self.patience is not None:
-            self.stopped_at = np.where(active & (self.since_best >= self.patience), step, self.stopped_at)
+            stale = step - self.best_step >= self.patience
+            self.stopped_at = np.where(active & stale, step, self.stopped_at)
         return improved
 
     @property
