@@ -329,8 +329,10 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
 
     lines = ["# powerkit report", "", f"{report['runs']} run(s). Returns are real-env returns of the trained agents "
              "acting greedily (per seed: the mean over its evaluation episodes), aggregated over seeds with rliable: "
-             "IQM, mean and median with 95% stratified-bootstrap confidence intervals. *sampled*: the mean return "
-             "of the same agents sampling their actions, on as many episodes.", ""]
+             "IQM, mean and median with 95% stratified-bootstrap confidence intervals. The intervals cover agent "
+             "seeds only: a row's dataset and ensemble are one draw (the Draws table, where there is one, shows "
+             "each draw apart). *sampled*: the mean return of the same agents sampling their actions, on as many "
+             "episodes.", ""]
     notes = [f"Skipped: {reason}" for reason in report.get("skipped", [])]
     notes += [f"Warning: {warning}" for warning in report.get("warnings", [])]
     lines += [f"- {note}" for note in notes] + ([""] if notes else [])
