@@ -65,8 +65,8 @@ def make_rollout(env: EnsembleBatchEnv, steps: int, with_policy: bool):
                 action = pi.sample(seed=k_act)[0]
             else:
                 action = env.action_spec.random(k_act, n)
-            obs, state, reward, done, level = env.step(k_env, state, action, env_params)
-            return (obs, state, hidden, done), reward.sum()
+            out = env.step(k_env, state, action, env_params)
+            return (out.obs, out.state, hidden, out.done), out.reward.sum()
 
         carry = (obs, state, network.initial_hidden(n), jnp.zeros(n, bool))
         _, rewards = jax.lax.scan(step, carry, jax.random.split(key, steps))
