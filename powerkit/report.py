@@ -95,6 +95,7 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
         "train_loss": wm.get("train_mse", wm.get("train_loss", [])),
         "val_loss": wm.get("val_mse", wm.get("val_loss", [])),
         "val_half_mse": wm.get("val_half_mse"),  # the paper prototype's ½·MSE (newer results.json)
+        "test_loss": wm.get("test_mse"),  # rows the subsample left out (newer results.json, below 100%)
         "wm_steps": wm.get("steps"), "wm_stop_reason": wm.get("stop_reason"), "wm_diverged": wm.get("diverged"),
         "curve": agent.get("curve", {}),
         "exploitation_gap": _gap(agent.get("curve", {})),
@@ -182,6 +183,8 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
             "train_loss_mean": float(tl.mean()), "train_loss_median": float(np.median(tl)),
             "val_loss_mean": float(vl.mean()), "val_loss_median": float(np.median(vl)),
             "val_half_mse_mean": None if e["val_half_mse"] is None else float(np.mean(e["val_half_mse"])),
+            "test_loss_mean": None if e["test_loss"] is None else float(np.mean(e["test_loss"])),
+            "test_loss_median": None if e["test_loss"] is None else float(np.median(e["test_loss"])),
             "steps_median": None if e["wm_steps"] is None else float(np.median(e["wm_steps"])),
             "stop_reasons": None if e["wm_stop_reason"] is None else
             {r: e["wm_stop_reason"].count(r) for r in dict.fromkeys(e["wm_stop_reason"])},
@@ -367,13 +370,15 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
     wm_drawn = len({w.get("seed", 0) for w in wms}) > 1
     lines += ["", "## World models (L2 loss over members)", "",
               "MSE over [next_obs, reward] in the env's units, of each member's kept (best-validation) "
-              "params on the whole split; ½·MSE is the paper prototype's `mean(optax.l2_loss)`. Steps: "
-              "the median member's gradient steps; stopped: by patience or by the step cap.", "",
+              "params on the whole split; ½·MSE is the paper prototype's `mean(optax.l2_loss)`. val: the "
+              "episodes held out to stop training (so biased low); test: rows of the full dataset the "
+              "subsample left out (none at 100%). Steps: the median member's gradient steps; stopped: by "
+              "patience or by the step cap.", "",
               "| env | % data | " + ("sweep | " if wm_swept else "") + ("draw (seed) | " if wm_drawn else "")
               + "transitions | members | train MSE mean | train MSE median | val MSE mean | val MSE median "
-              "| val ½·MSE mean | steps | stopped | diverged |",
+              "| val ½·MSE mean | test MSE mean | test MSE median | steps | stopped | diverged |",
               "|---|---:|" + ("---|" if wm_swept else "") + ("---:|" if wm_drawn else "")
-              + "---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+              + "---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     for w in wms:
         stops = ", ".join(f"{n} {r}" for r, n in (w.get("stop_reasons") or {}).items()) or "–"
         lines.append(f"| {w['env']} | {w['ratio']:g} | " + (f"{sweep_text(w.get('sweep')) or '–'} | " if wm_swept else "")
@@ -381,6 +386,7 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
                      + f"{w['transitions']} | {w['members']} | "
                      f"{w['train_loss_mean']:.3g} | {w['train_loss_median']:.3g} | "
                      f"{w['val_loss_mean']:.3g} | {w['val_loss_median']:.3g} | {_fmt3(w.get('val_half_mse_mean'))} | "
+                     f"{_fmt3(w.get('test_loss_mean'))} | {_fmt3(w.get('test_loss_median'))} | "
                      f"{_fmt3(w.get('steps_median'), '.0f')} | {stops} | {_fmt3(w.get('diverged'), 'd')} |")
     lines += ["", "## Exploitation gap", "",
               "In-model return (training episodes) minus real-env return (evaluation episodes after each "

@@ -130,6 +130,7 @@ class Dataset:
     full: Any  # Transitions as made (and cached)
     train: Any  # the part the world models (or an offline agent) learn from: dataset.params.ratio
     ratio: float
+    left_out: Any = None  # the rows the subsample left out (None at 100%): the world models' test rows
 
 
 class DatasetStage(Stage):
@@ -147,7 +148,8 @@ class DatasetStage(Stage):
         if save_to and not Path(save_to).exists():  # a cache hit or a resume skipped the factory's save
             full.save(save_to)
         ratio = float(getattr(params, "ratio", 100))
-        return Dataset(full, full.subsample(ratio, int(getattr(params, "subsample_seed", 0))), ratio)
+        train, left_out = full.subsample_split(ratio, int(getattr(params, "subsample_seed", 0)))
+        return Dataset(full, train, ratio, left_out)
 
     def run(self, ctx, art):
         return self._split(self.call("dataset", ctx))
@@ -169,7 +171,8 @@ class DatasetStage(Stage):
 
 
 class WorldModelsStage(Stage):
-    name, version = "world_models", 3  # 3: trained to convergence, episode split, per-split metrics
+    # 3: trained to convergence, episode split, per-split metrics; 4: a test split (rows left out)
+    name, version = "world_models", 4
     files = ("world_models.json", "ensemble.msgpack", "ensemble_holdout.msgpack")
 
     def needed(self):
@@ -179,7 +182,12 @@ class WorldModelsStage(Stage):
         return world_models_key(keyed_manifest(self.resolved), keys["dataset"], self.version)
 
     def run(self, ctx, art):
-        return self.component("world_model").train(ctx, art["dataset"].train, self.m.world_model.ensemble)
+        world_model, data = self.component("world_model"), art["dataset"]
+        ensemble = world_model.train(ctx, data.train, self.m.world_model.ensemble)
+        test_rows = int(getattr(world_model.params, "test_max_transitions", 0))
+        if data.left_out is not None and len(data.left_out) and test_rows:
+            ensemble.measure("test", data.left_out.at_most(test_rows))
+        return ensemble
 
     def save(self, run_dir, ensemble):
         from powerkit.worldmodels.checkpoint import save_ensemble
@@ -199,7 +207,9 @@ def world_models_results(ensemble) -> dict[str, Any]:
     """results.json's world_models section: each number named for what it is. ``*_mse``:
     the kept params' MSE over [next_obs, reward] in the env's units on a whole split;
     ``half_mse`` the paper prototype's ½·MSE; ``normalised_mse`` per dimension over its
-    variance; ``train_minibatch_loss`` is not here (it is the history's running objective)."""
+    variance; ``train_minibatch_loss`` is not here (it is the history's running objective).
+    Splits: ``train`` and ``val`` (the episodes held out for early stopping) of the
+    subsample, and ``test`` (rows of the full dataset the subsample left out, below 100%)."""
     out: dict[str, Any] = {"members": ensemble.members, **ensemble.training}
     for split, metrics in ensemble.metrics.items():
         out.update({f"{split}_{name}": value for name, value in metrics.items()})

@@ -131,11 +131,18 @@ def test_another_sampler_reuses_the_cached_dataset_and_ensemble(tiny_run, stage_
     np.testing.assert_array_equal(copy.action, made.action)
     assert r["world_models"]["val_mse"] == base["world_models"]["val_mse"]
     assert r["agent"]["sampler"] == "dr_step"
-    # Another world-model setting is a different ensemble: only the dataset is reused.
-    out2 = run_pipeline(load_manifest(TINY, overrides=["world_model.params.max_steps=100",
+    # Another world-model setting (and ratio) is a different ensemble: only the dataset is reused.
+    out2 = run_pipeline(load_manifest(TINY, overrides=["world_model.params.max_steps=100", "dataset.params.ratio=50",
                                                       "agent.params.total_timesteps=8192"]),
                         out=tmp_path / "steps100", show_progress=False, cache=stage_cache)
-    assert results(out2)["cached_stages"] == ["dataset"]
+    r2 = results(out2)
+    assert r2["cached_stages"] == ["dataset"]
+    # Below 100% the members are also measured on the rows the subsample left out.
+    wm2, d2 = r2["world_models"], r2["dataset"]
+    assert wm2["test_transitions"] == d2["full_transitions"] - d2["transitions"] > 0
+    assert len(wm2["test_mse"]) == 4 and wm2["test_mse_median"] == pytest.approx(float(np.median(wm2["test_mse"])))
+    assert wm2["train_transitions"] + wm2["val_transitions"] == d2["transitions"]
+    assert not any(k.startswith("test_") for k in base["world_models"])  # 100%: nothing left out
 
 
 def test_out_dir_of_another_manifest_is_refused(tiny_run):

@@ -151,6 +151,20 @@ def test_subsample_is_a_fixed_transition_level_part_that_keeps_start_states():
     assert data.subsample(100, seed=0) is data
 
 
+def test_subsample_split_leaves_out_exactly_the_rows_it_did_not_keep():
+    data = small(n=200)
+    kept, left = data.subsample_split(5, seed=0)
+    np.testing.assert_array_equal(kept.obs_index, data.subsample(5, seed=0).obs_index)
+    assert len(kept) + len(left) == len(data)
+    # Each row of the dataset is on exactly one side (rows are told apart by their frames).
+    assert sorted(np.r_[kept.obs_index, left.obs_index].tolist()) == sorted(data.obs_index.tolist())
+    whole, none = data.subsample_split(100, seed=0)
+    assert whole is data and none is None
+    few = left.at_most(20, seed=0)
+    assert len(few) == 20 and set(few.obs_index.tolist()) <= set(left.obs_index.tolist())
+    assert left.at_most(10_000) is left
+
+
 def test_continuous_actions_round_trip_as_float_rows(tmp_path):
     data = small()
     cont = Transitions(**{**data.__dict__, "action": np.linspace(-2, 2, 10, dtype=np.float32)[:, None]})

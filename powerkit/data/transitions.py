@@ -164,11 +164,24 @@ class Transitions:
         Start states are kept whole: they are where episodes begin, not data the world
         models learn from, and the smallest ratios would otherwise leave none.
         """
+        return self.subsample_split(percent, seed)[0]
+
+    def subsample_split(self, percent: float, seed: int) -> tuple["Transitions", "Transitions | None"]:
+        """``subsample`` and the rows it left out (None at 100%): the rows no model trained on,
+        which is what a test error is measured on."""
         if percent >= 100:
-            return self
+            return self, None
         n = max(1, int(round(len(self) * percent / 100)))
-        idx = np.sort(np.random.default_rng(seed).permutation(len(self))[:n])
-        return self.rows(idx, source=f"{self.source} ({percent:g}% of {len(self)} transitions, seed {seed})")
+        order = np.random.default_rng(seed).permutation(len(self))
+        kept = self.rows(np.sort(order[:n]), source=f"{self.source} ({percent:g}% of {len(self)} transitions, seed {seed})")
+        left = self.rows(np.sort(order[n:]), source=f"{self.source} (the {100 - percent:g}% left out, seed {seed})")
+        return kept, left
+
+    def at_most(self, n: int, seed: int = 0) -> "Transitions":
+        """All rows, or ``n`` of them chosen by a fixed seed (in their original order)."""
+        if len(self) <= n:
+            return self
+        return self.rows(np.sort(np.random.default_rng(seed).choice(len(self), n, replace=False)))
 
     # --- files -------------------------------------------------------------------------
 

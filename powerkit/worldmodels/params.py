@@ -41,6 +41,10 @@ class EnsembleTrainingParams(Params):
     val_fraction: float = Field(
         0.1, gt=0, lt=1, description="Fraction of the episodes held out for validation (split by episode, "
         "so neighbouring steps of one episode never sit on both sides).")
+    test_max_transitions: int = Field(
+        100_000, ge=0, description="Below 100% data, the kept params are also measured on the rows the "
+        "subsample left out (results.json: test_*), at most this many of them chosen by a fixed seed; "
+        "0 skips the test split.")
     feed: Literal["auto", "device", "host"] = Field(
         "auto", description="Where minibatches come from: device: the split's frames sit on the device "
         "and an evaluation interval is one program; host: frames stay in host memory and each minibatch "

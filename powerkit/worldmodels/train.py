@@ -90,6 +90,8 @@ class TrainedEnsemble:
     holdout_history: list[dict] = field(default_factory=list)
     holdout_training: dict[str, list] = field(default_factory=dict)
     holdout_metrics: dict[str, dict] = field(default_factory=dict)
+    # Per dimension of [Δobs, reward] over the training split: what normalised_mse divides by.
+    target_var: np.ndarray | None = None
 
     @property
     def holdout_members(self) -> int:
@@ -104,6 +106,12 @@ class TrainedEnsemble:
     def val_loss(self) -> list[float]:
         """Raw-unit MSE of the kept params on the whole validation split, per member."""
         return self.metrics["val"]["mse"]
+
+    def measure(self, split: str, data: Transitions) -> None:
+        """Add ``split``'s ``split_metrics`` of the kept params (e.g. ``test``: rows never trained
+        on nor used to stop), normalised by the training split's variance."""
+        var = self.target_var if self.target_var is not None else target_variance(data)
+        self.metrics[split] = split_metrics(self.member, self.params, data, var)
 
 
 def split_dataset(data: Transitions, val_fraction: float, key: jax.Array) -> tuple[Transitions, Transitions]:
@@ -413,7 +421,7 @@ def split_metrics(member: WorldModelMember, params: Any, data: Transitions, targ
     per_dim = total / len(data)  # [M, D]
     varies = target_var > 1e-12
     normalised = np.where(varies, per_dim / np.where(varies, target_var, 1.0), np.nan)
-    out = {"mse": per_dim.mean(1).tolist(), "half_mse": (0.5 * per_dim.mean(1)).tolist(),
+    out = {"transitions": len(data), "mse": per_dim.mean(1).tolist(), "half_mse": (0.5 * per_dim.mean(1)).tolist(),
            "normalised_mse": np.nanmean(normalised, 1).tolist() if varies.any() else [float("nan")] * len(per_dim)}
     if len(member.obs_shape) == 1:
         out["mse_per_dim"] = per_dim.tolist()
@@ -460,7 +468,7 @@ def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ens
     if any(training["diverged"]):
         warnings.warn(f"world_model: members {np.flatnonzero(training['diverged']).tolist()} diverged (validation "
                       f"loss above {DIVERGED_FACTOR:g}x the members' median); results.json flags them", stacklevel=2)
-    result = TrainedEnsemble(member, stacked, ensemble.members, history, training, metrics)
+    result = TrainedEnsemble(member, stacked, ensemble.members, history, training, metrics, target_var=var)
     if ensemble.holdout:
         # As in the paper (§4.3): hold-out members learn from the split the others never saw,
         # so their dynamics are an independent check. They are reference models, tuned on
