@@ -55,6 +55,16 @@ class Batch(NamedTuple):
     reward: object  # [B]
     next_obs: object  # [B, *obs_shape]
 
+    def targets(self):
+        """``[Δobs, reward]`` per row (observations flattened): what a dynamics model predicts.
+        numpy or jax, as the rows are."""
+        if isinstance(self.obs, np.ndarray):
+            xp = np
+        else:
+            import jax.numpy as xp
+        n = self.reward.shape[0]
+        return xp.concatenate([(self.next_obs - self.obs).reshape(n, -1), self.reward[:, None]], axis=1)
+
 
 @dataclass(frozen=True)
 class Transitions:

@@ -41,16 +41,10 @@ class MLPParams(NamedTuple):
     targets: Normalizer  # over [Δobs, reward]
 
 
-def targets_of(obs: np.ndarray, reward: np.ndarray, next_obs: np.ndarray):
-    """``[Δobs, reward]`` rows (numpy or jax)."""
-    xp = jnp if isinstance(obs, jax.Array) else np
-    return xp.concatenate([next_obs - obs, reward[:, None]], axis=1)
-
-
 def fit_normalizers(example: Batch) -> tuple[Normalizer, Normalizer]:
     """Means and floored stds of observations and targets over the training split (numpy)."""
     obs = np.asarray(example.obs)
-    y = targets_of(obs, np.asarray(example.reward), np.asarray(example.next_obs))
+    y = Batch(obs, None, np.asarray(example.reward), np.asarray(example.next_obs)).targets()
     inputs = Normalizer(jnp.asarray(obs.mean(0)), jnp.asarray(np.maximum(obs.std(0), STD_FLOOR)))
     targets = Normalizer(jnp.asarray(y.mean(0)), jnp.asarray(np.maximum(y.std(0), STD_FLOOR)))
     return inputs, targets
@@ -101,7 +95,7 @@ class MLPMember:
         """Features and normalised targets of a whole split, computed once before training:
         ``loss`` then trains on minibatches of these rows (fixed statistics, so exact)."""
         x = features(self, params.inputs, jnp.asarray(batch.obs), jnp.asarray(batch.action))
-        y = params.targets.normalize(jnp.asarray(targets_of(batch.obs, batch.reward, batch.next_obs)))
+        y = params.targets.normalize(jnp.asarray(batch.targets()))
         return x, y
 
     def loss(self, params: MLPParams, rows: tuple[jax.Array, jax.Array]):

@@ -434,8 +434,7 @@ def target_variance(data: Transitions, chunk: int = 65536) -> np.ndarray:
     n, s, s2 = 0, 0.0, 0.0
     for start in range(0, len(data), chunk):
         b = data.batch(np.arange(start, min(start + chunk, len(data))))
-        y = np.concatenate([(np.asarray(b.next_obs, np.float64) - np.asarray(b.obs, np.float64)).reshape(len(b.reward), -1),
-                            np.asarray(b.reward, np.float64)[:, None]], axis=1)
+        y = Batch(*(np.asarray(x, np.float64) for x in (b.obs, b.action, b.reward, b.next_obs))).targets()
         n, s, s2 = n + len(y), s + y.sum(0), s2 + (y**2).sum(0)
     mean = s / n
     return np.maximum(s2 / n - mean**2, 0.0)
