@@ -170,20 +170,11 @@ class Manifest(BaseModel):
     @field_validator("sweep")
     @classmethod
     def _sweep_lists(cls, value):
-        for key, values in (value or {}).items():
-            if not values:
-                raise ValueError(f"{key}: give at least one value")
-            if key == "include":  # sub-grids: {key: value or [values]} each
-                for j, entry in enumerate(values):
-                    if not isinstance(entry, dict) or not entry:
-                        raise ValueError(f"include[{j}]: expected a mapping of override keys to values")
-                    for k, v in entry.items():
-                        if str(k).split(".")[0] in _UNSWEEPABLE:
-                            raise ValueError(f"include[{j}].{k}: cannot be swept")
-                        if v == []:
-                            raise ValueError(f"include[{j}].{k}: give at least one value")
-            elif key.split(".")[0] in _UNSWEEPABLE:
-                raise ValueError(f"{key}: cannot be swept")
+        # The same rules `validate` reports with positions (``sweep_problems``), for a manifest
+        # built in code.
+        problems = sweep_problems(value or {})
+        if problems:
+            raise ValueError("; ".join(f"{p.path.removeprefix('sweep.')}: {p.message}" for p in problems))
         return value
 
     def cross_stage_problems(self) -> list[tuple[Loc, str]]:
@@ -479,55 +470,60 @@ def _sweep_grid(cfg: DictConfig) -> tuple[dict[str, list[Any]], list[dict[str, _
     if cfg.get("sweep") is None:
         return {}, []
     sweep = _resolve(OmegaConf.create({"sweep": cfg.sweep}))["sweep"]
-    if not isinstance(sweep, dict):
-        raise ManifestError(Problem("expected a mapping of override keys to non-empty lists, "
-                                    "e.g. {sampler.plugin: [wm, dr], dataset.params.ratio: [5, 100]}",
-                                    path="sweep", loc=("sweep",)))
-    has_include, include = "include" in sweep, sweep.pop("include", None)
-    problems = [Problem("cannot be swept", path=f"sweep.{k}", loc=("sweep", k), anchor="key")
-                for k in sweep if str(k).split(".")[0] in _UNSWEEPABLE]
-    problems += [Problem("expected a non-empty list of values, e.g. [wm, dr]", path=f"sweep.{k}",
-                         loc=("sweep", k)) for k, v in sweep.items() if not (isinstance(v, list) and v)]
-    includes: list[dict[str, _Axis]] = []
-    if has_include:
-        if not (isinstance(include, list) and include):
-            problems.append(Problem("expected a non-empty list of cells to add, e.g. "
-                                    "[{seed: 1, dataset.params.ratio: [1, 5]}]",
-                                    path="sweep.include", loc=("sweep", "include")))
-        elif not sweep:
-            problems.append(Problem("adds cells to a grid, and the sweep has none: give the grid's keys "
-                                    "beside it (a list of values each)", path="sweep.include",
-                                    loc=("sweep", "include"), anchor="key"))
-        else:
-            for j, entry in enumerate(include):
-                axes, entry_problems = _include_axes(j, entry)
-                problems += entry_problems
-                includes.append(axes)
+    problems = sweep_problems(sweep)
     if problems:
         raise ManifestError(problems)
-    return {str(k): v for k, v in sweep.items()}, includes
+    include = sweep.pop("include", None) or []
+    return {str(k): v for k, v in sweep.items()}, [_include_axes(j, entry) for j, entry in enumerate(include)]
 
 
-def _include_axes(j: int, entry: Any) -> tuple[dict[str, _Axis], list[Problem]]:
-    """An include entry's keys as axes: a list is its values, anything else one value."""
+def sweep_problems(sweep: Any) -> list[Problem]:
+    """What is wrong with a ``sweep:`` section (a mapping of override keys to value lists,
+    plus an optional ``include:`` list of sub-grids), each at its path."""
+    if not isinstance(sweep, dict):
+        return [Problem("expected a mapping of override keys to non-empty lists, "
+                        "e.g. {sampler.plugin: [wm, dr], dataset.params.ratio: [5, 100]}",
+                        path="sweep", loc=("sweep",))]
+    grid = {k: v for k, v in sweep.items() if k != "include"}
+    problems = [Problem("cannot be swept", path=f"sweep.{k}", loc=("sweep", k), anchor="key")
+                for k in grid if str(k).split(".")[0] in _UNSWEEPABLE]
+    problems += [Problem("expected a non-empty list of values, e.g. [wm, dr]", path=f"sweep.{k}",
+                         loc=("sweep", k)) for k, v in grid.items() if not (isinstance(v, list) and v)]
+    if "include" not in sweep:
+        return problems
+    include = sweep["include"]
+    if not (isinstance(include, list) and include):
+        problems.append(Problem("expected a non-empty list of cells to add, e.g. "
+                                "[{seed: 1, dataset.params.ratio: [1, 5]}]",
+                                path="sweep.include", loc=("sweep", "include")))
+    elif not grid:
+        problems.append(Problem("adds cells to a grid, and the sweep has none: give the grid's keys "
+                                "beside it (a list of values each)", path="sweep.include",
+                                loc=("sweep", "include"), anchor="key"))
+    else:
+        for j, entry in enumerate(include):
+            at = ("sweep", "include", j)
+            if not (isinstance(entry, dict) and entry):
+                problems.append(Problem("expected a mapping of override keys to a value or a list of values, "
+                                        "e.g. {seed: 1, dataset.params.ratio: [1, 5]}",
+                                        path=f"sweep.include[{j}]", loc=at))
+                continue
+            for k, v in entry.items():
+                key, path = str(k), f"sweep.include[{j}].{k}"
+                if key.split(".")[0] in _UNSWEEPABLE:
+                    problems.append(Problem("cannot be swept", path=path, loc=at + (key,), anchor="key"))
+                elif v == []:
+                    problems.append(Problem("expected a value or a non-empty list of values, e.g. 1 or [1, 5]",
+                                            path=path, loc=at + (key,)))
+    return problems
+
+
+def _include_axes(j: int, entry: dict) -> dict[str, _Axis]:
+    """An include entry's keys as axes (checked by ``sweep_problems``): a list is its values,
+    anything else one value."""
     at = ("sweep", "include", j)
-    if not (isinstance(entry, dict) and entry):
-        return {}, [Problem("expected a mapping of override keys to a value or a list of values, "
-                            "e.g. {seed: 1, dataset.params.ratio: [1, 5]}", path=f"sweep.include[{j}]", loc=at)]
-    axes: dict[str, _Axis] = {}
-    problems = []
-    for k, v in entry.items():
-        key, path = str(k), f"sweep.include[{j}].{k}"
-        if key.split(".")[0] in _UNSWEEPABLE:
-            problems.append(Problem("cannot be swept", path=path, loc=at + (key,), anchor="key"))
-        elif v == []:
-            problems.append(Problem("expected a value or a non-empty list of values, e.g. 1 or [1, 5]",
-                                    path=path, loc=at + (key,)))
-        elif isinstance(v, list):
-            axes[key] = [(x, at + (key, i)) for i, x in enumerate(v)]
-        else:
-            axes[key] = [(v, at + (key,))]
-    return axes, problems
+    return {str(k): [(x, at + (str(k), i)) for i, x in enumerate(v)] if isinstance(v, list) else [(v, at + (str(k),))]
+            for k, v in entry.items()}
 
 
 def _sweep_cells(grid: dict[str, list[Any]], includes: list[dict[str, _Axis]]

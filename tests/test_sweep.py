@@ -138,6 +138,19 @@ def test_bad_include_entries_are_positioned_and_validate_names_them(tmp_path, ca
     assert (p.path, p.message, p.line) == ("sweep.include[0].name", "cannot be swept", line_of(text, "name: other")[0])
 
 
+def test_a_manifest_built_in_code_gets_the_same_sweep_rules():
+    import yaml
+    from pydantic import ValidationError
+
+    from powerkit.manifest import Manifest
+
+    data = yaml.safe_load(SWEEP.read_text())
+    data["sweep"]["include"] = [{"name": "other"}, {"seed": []}]
+    with pytest.raises(ValidationError) as e:
+        Manifest.model_validate(data)
+    assert "include[0].name: cannot be swept; include[1].seed: expected a value or a non-empty list" in str(e.value)
+
+
 def test_a_value_listed_twice_in_the_grid_is_refused(tmp_path):
     path = tmp_path / "sweep.yaml"
     path.write_text(SWEEP.read_text().replace("sampler.plugin: [wm, dr]", "sampler.plugin: [wm, wm]"))
