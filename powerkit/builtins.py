@@ -11,7 +11,7 @@ from powerkit.agents.bc.params import BCParams
 from powerkit.agents.ppo.params import OnlinePPOParams, RecurrentPPOParams
 from powerkit.config import NoParams
 from powerkit.data.params import CuratedDatasetParams, FileDatasetParams
-from powerkit.envs.params import GymnaxEnvParams
+from powerkit.envs.params import BraxEnvParams, GymnaxEnvParams
 from powerkit.evaluate.params import RealEnvEvalParams
 from powerkit.hookspecs import hookimpl
 from powerkit.samplers import params as sampler_params
@@ -25,8 +25,15 @@ def powerkit_register(registry) -> None:
         factory="powerkit.envs.gymnax_env:make_env",
         description="A gymnax environment (the real env: curation and evaluation only).",
     )
+    registry.add(
+        "env", "brax", params=BraxEnvParams,
+        factory="powerkit.envs.brax_env:make_brax_env",
+        description="A Brax environment (continuous control; curation, evaluation, the online baseline).",
+    )
     for env_id, rule in [("CartPole-v1", "cartpole_rule"), ("Acrobot-v1", "acrobot_rule"),
-                         ("MountainCar-v0", "mountain_car_rule"), ("Pendulum-v1", "never_rule")]:
+                         ("MountainCar-v0", "mountain_car_rule"), ("Pendulum-v1", "never_rule"),
+                         ("hopper", "hopper_rule"), ("walker2d", "walker2d_rule"), ("ant", "ant_rule"),
+                         ("halfcheetah", "never_rule")]:
         registry.add("termination", env_id, params=NoParams, factory=f"powerkit.envs.termination:{rule}",
                      description=f"{env_id}'s own termination rule on (predicted) observations.")
     registry.add(

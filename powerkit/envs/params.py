@@ -2,10 +2,38 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from powerkit.config import Params
 
 
 class GymnaxEnvParams(Params):
     env_id: str = Field("CartPole-v1", description="gymnax environment id, e.g. CartPole-v1.")
+
+
+# Brax's registry in the version we test against (brax 0.14): `validate` lists these
+# without importing JAX; the factory checks brax's own registry too.
+BRAX_ENVS = ("ant", "fast", "halfcheetah", "hopper", "humanoid", "humanoidstandup", "inverted_pendulum",
+             "inverted_double_pendulum", "pusher", "reacher", "swimmer", "walker2d")
+BRAX_BACKENDS = ("generalized", "positional", "spring", "mjx")
+
+
+class BraxEnvParams(Params):
+    env_id: str = Field("hopper", description=f"Brax environment name: one of {', '.join(BRAX_ENVS)}.")
+    backend: str = Field(
+        "generalized", description=f"Brax physics pipeline: one of {', '.join(BRAX_BACKENDS)}.")
+    episode_length: int = Field(1000, ge=1, description="The time limit: a truncation, never a termination.")
+
+    @field_validator("env_id")
+    @classmethod
+    def _known_env(cls, value: str) -> str:
+        if value not in BRAX_ENVS:
+            raise ValueError(f"{value!r} is not a Brax environment (choices: {', '.join(BRAX_ENVS)})")
+        return value
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, value: str) -> str:
+        if value not in BRAX_BACKENDS:
+            raise ValueError(f"{value!r} is not a Brax backend (choices: {', '.join(BRAX_BACKENDS)})")
+        return value

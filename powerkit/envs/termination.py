@@ -39,8 +39,33 @@ def mountain_car_terminated(obs: jax.Array) -> jax.Array:
 
 
 def never_terminates(obs: jax.Array) -> jax.Array:
-    """gymnax Pendulum-v1: episodes end only at the time limit."""
+    """gymnax Pendulum-v1, Brax halfcheetah: episodes end only at the time limit."""
     return jnp.zeros(obs.shape[:-1], bool)
+
+
+# Brax's healthy-state rules (brax 0.14, the envs' defaults), on observations that exclude
+# the x (and for ant the y) position: obs[0] is the torso's height.
+
+def hopper_terminated(obs: jax.Array) -> jax.Array:
+    """Brax hopper: unhealthy when the torso is at or below 0.7, its angle leaves (-0.2, 0.2)
+    or a joint position leaves (-100, 100). The env also bounds the velocities at ±100,
+    which the observation cannot show (it clips them to ±10): that part of the rule is not
+    applied; on real rollouts it has not fired (tests/test_brax.py)."""
+    z, angle, joints = obs[..., 0], obs[..., 1], obs[..., 1:5]
+    healthy = (z > 0.7) & (angle > -0.2) & (angle < 0.2) & jnp.all(jnp.abs(joints) < 100.0, axis=-1)
+    return ~healthy
+
+
+def walker2d_terminated(obs: jax.Array) -> jax.Array:
+    """Brax walker2d: unhealthy when the torso leaves (0.8, 2.0) or its angle leaves (-1, 1)."""
+    z, angle = obs[..., 0], obs[..., 1]
+    return ~((z > 0.8) & (z < 2.0) & (angle > -1.0) & (angle < 1.0))
+
+
+def ant_terminated(obs: jax.Array) -> jax.Array:
+    """Brax ant: unhealthy when the torso's height leaves [0.2, 1.0]."""
+    z = obs[..., 0]
+    return (z < 0.2) | (z > 1.0)
 
 
 def cartpole_rule(params=None) -> TerminationFn:
@@ -68,3 +93,15 @@ def termination_for(env_id: str, registry=None) -> TerminationFn | None:
     if env_id not in registry.names("termination"):
         return None
     return registry.get("termination", env_id).build()
+
+
+def hopper_rule(params=None) -> TerminationFn:
+    return hopper_terminated
+
+
+def walker2d_rule(params=None) -> TerminationFn:
+    return walker2d_terminated
+
+
+def ant_rule(params=None) -> TerminationFn:
+    return ant_terminated

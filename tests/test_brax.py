@@ -1,0 +1,99 @@
+"""The Brax adapter: the batch-env contract (auto-reset, time limit kept apart from the
+env's own termination, the observation the step reached), and the termination rules on
+observations agreeing with the env's own ``done`` on real rollouts."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
+from powerkit.envs.brax_env import make_brax_env
+from powerkit.envs.params import BraxEnvParams
+from powerkit.registry import load_registry
+
+NUM_ENVS, STEPS = 16, 200  # 3,200 real transitions per env
+
+
+def random_rollout(env, num_envs: int, steps: int, seed: int = 0):
+    """Random actions in ``num_envs`` batched copies: every BatchStep field, stacked over time."""
+    batch = GymnaxBatchEnv(env, num_envs)
+
+    @jax.jit
+    def run(key):
+        obs, state = batch.reset(key)
+
+        def body(state, k):
+            ka, ks = jax.random.split(k)
+            action = env.action_spec.random(ka, num_envs)
+            out = batch.step(ks, state, action)
+            return out.state, (out.obs, out.reward, out.done, out.truncated, out.final_obs, state.t)
+
+        _, trace = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return obs, trace
+
+    return jax.tree.map(np.asarray, run(jax.random.PRNGKey(seed)))
+
+
+@pytest.fixture(scope="module")
+def registry():
+    return load_registry()
+
+
+@pytest.fixture(scope="module")
+def hopper_rollout(registry):
+    env = make_brax_env(BraxEnvParams(env_id="hopper", episode_length=60), registry)
+    return env, random_rollout(env, NUM_ENVS, STEPS)
+
+
+def test_the_adapter_obeys_the_batch_env_contract(hopper_rollout):
+    env, (first_obs, (obs, reward, done, truncated, final_obs, t)) = hopper_rollout
+    assert env.obs_shape == (11,) and env.action_spec.size == 3 and not env.action_spec.discrete
+    assert first_obs.shape == (NUM_ENVS, 11) and obs.shape == (STEPS, NUM_ENVS, 11)
+    assert reward.shape == done.shape == truncated.shape == (STEPS, NUM_ENVS) and np.isfinite(reward).all()
+    terminated = done & ~truncated
+    assert terminated.any() and truncated.any()  # random hoppers fall, and some last to the limit
+    # The time limit is a truncation at exactly the episode length, never counted as a
+    # termination; the step counter restarts after every end.
+    assert (t[truncated] == 59).all() and (t[terminated] <= 59).all()
+    np.testing.assert_array_equal(t[1:][done[:-1]], 0)
+    # Auto-reset: after an end the next observation is a fresh start (torso near its initial
+    # height 1.25), and final_obs is the observation the step reached; elsewhere they agree.
+    assert np.abs(obs[done][:, 0] - 1.25).max() < 0.05
+    np.testing.assert_array_equal(obs[~done], final_obs[~done])
+    assert not np.allclose(obs[done], final_obs[done])
+
+
+def test_results_name_the_physics(registry):
+    env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="positional"), registry)
+    described = env.describe()
+    assert described["library"] == "brax" and described["backend"] == "positional"
+    assert described["version"].count(".") >= 1 and env.max_steps == 1000
+    # halfcheetah declares that its episodes never end before the time limit.
+    assert not bool(env.termination_fn(jnp.zeros((3, 17))).any())
+
+
+@pytest.mark.parametrize("env_id", ["hopper", "walker2d", "ant"])
+def test_termination_rule_agrees_with_the_env_on_real_rollouts(registry, hopper_rollout, env_id):
+    if env_id == "hopper":  # one compiled hopper serves both tests
+        env, (_, (_, _, done, truncated, final_obs, _)) = hopper_rollout
+    else:
+        env = make_brax_env(BraxEnvParams(env_id=env_id), registry)
+        _, (_, _, done, truncated, final_obs, _) = random_rollout(env, NUM_ENVS, STEPS, seed=1)
+    terminated = done & ~truncated
+    predicted = np.asarray(env.termination_fn(jnp.asarray(final_obs)))
+    assert terminated.sum() > 20 and (~terminated).sum() > 1000  # both sides of the rule are exercised
+    # On every step of 3,200 real transitions: the rule on the observation the step reached
+    # is the env's own done.
+    np.testing.assert_array_equal(predicted, terminated)
+
+
+def test_unknown_env_or_backend_is_a_validation_error_listing_the_choices():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="'hoper' is not a Brax environment .*hopper"):
+        BraxEnvParams(env_id="hoper")
+    with pytest.raises(ValidationError, match="'cuda' is not a Brax backend .*generalized, positional, spring, mjx"):
+        BraxEnvParams(backend="cuda")
