@@ -27,12 +27,16 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 
-def dataset_key(data: dict, version: int = 1) -> str:
-    """The full dataset's key (the ratio picks the world models' part of it later)."""
+def dataset_key(data: dict, version: int = 1, physics: dict | None = None) -> str:
+    """The full dataset's key (the ratio picks the world models' part of it later).
+    ``physics``: the env's ``describe()`` (library, version, backend), so a dataset made
+    by another Brax or gymnax version is made again rather than served from the cache."""
     full = dict(data["dataset"])
     full["params"] = {k: _with_file_content(v) for k, v in dict(full.get("params") or {}).items()
                       if k not in SUBSAMPLE_KEYS + NOT_THE_DATA_KEYS}
     key = {"powerkit": __version__, "seed": data.get("seed", 0), "env": data["env"], "dataset": full}
+    if physics is not None:
+        key["physics"] = physics
     return _digest(key if version == 1 else {**key, "format": version})
 
 

@@ -106,12 +106,13 @@ def run_pipeline(
     ctx = StageContext(env=env, key=root_key, run_dir=run_dir, logger=logger, progress=progress, registry=registry)
     stages = [stage for stage in (cls(resolved) for cls in STAGES) if stage.needed()]
     artifacts: dict[str, Any] = {}
-    keys: dict[str, str] = {}
+    # What identifies the physics (library, version, backend) keys the dataset it makes.
+    keys: dict[str, Any] = {"physics": env.describe()}
     with progress, contextlib.closing(logger):
         for stage in stages:
             stage_ctx = dataclasses.replace(ctx, key=jax.random.fold_in(root_key, STAGE_ORDER.index(stage.name)))
             artifacts[stage.name] = run_stage(stage, stage_ctx, artifacts, keys, record, stage_cache)
-    results = assemble_results(resolved, stages, artifacts, record, sweep)
+    results = assemble_results(resolved, stages, artifacts, record, sweep, physics=keys["physics"])
     write_json(run_dir / "results.json", results)
     evaluation = results["eval"]
     seeds_text = f" × {evaluation['seeds']} seeds" if evaluation.get("seeds", 1) > 1 else ""
@@ -145,11 +146,12 @@ def run_stage(stage: Stage, ctx: StageContext, artifacts: dict[str, Any], keys: 
 
 
 def assemble_results(resolved: ResolvedManifest, stages: list[Stage], artifacts: dict[str, Any],
-                     record: StageRecord, sweep: dict[str, Any] | None = None) -> dict:
+                     record: StageRecord, sweep: dict[str, Any] | None = None,
+                     physics: dict[str, Any] | None = None) -> dict:
     """``results.json``: each stage's own sections, and the run's timings."""
     # ``sweep``: what tells this cell from the others ({} outside a sweep), for reports to group by.
     results: dict[str, Any] = {"name": resolved.manifest.name, "seed": resolved.manifest.seed,
-                               "sweep": dict(sweep or {})}
+                               "sweep": dict(sweep or {}), "physics": physics}
     for stage in stages:
         results.update(stage.results(artifacts[stage.name], artifacts))
     ran = [stage.name for stage in stages if record.done(stage.name)]

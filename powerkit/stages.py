@@ -140,7 +140,7 @@ class DatasetStage(Stage):
         return "dataset" in self.resolved.requires
 
     def cache_key(self, keys):
-        return dataset_key(keyed_manifest(self.resolved), self.version)
+        return dataset_key(keyed_manifest(self.resolved), self.version, keys.get("physics"))
 
     def _split(self, full) -> Dataset:
         params = self.resolved.params_of("dataset")

@@ -44,6 +44,15 @@ def test_without_a_world_model_section_there_is_only_the_dataset_key(tmp_path):
     assert stage_keys(with_wm)["world_models"] == world_models_key(with_wm, keys["dataset"], WorldModelsStage.version)
 
 
+def test_another_physics_library_version_or_backend_is_another_dataset(tmp_path):
+    data = manifest_with_dataset_file(tmp_path / "absent.npz")
+    brax = {"env_id": "hopper", "library": "brax", "version": "0.14.2", "backend": "generalized"}
+    key = dataset_key(data, DatasetStage.version, brax)
+    assert dataset_key(data, DatasetStage.version, dict(brax)) == key
+    assert dataset_key(data, DatasetStage.version, {**brax, "version": "0.15.0"}) != key
+    assert dataset_key(data, DatasetStage.version, {**brax, "backend": "spring"}) != key
+
+
 def test_stage_cache_stores_and_restores_the_files_it_is_given(tmp_path):
     run, other = tmp_path / "run", tmp_path / "other"
     run.mkdir(), other.mkdir()

@@ -61,6 +61,7 @@ def test_results_json_has_the_documented_shape(tiny_run):
     assert in_model[-1] > in_model[0] + 100, in_model
     assert r["eval"]["env"] == "CartPole-v1" and r["eval"]["episodes"] == 20
     assert set(r["timings_s"]) == {"dataset", "world_models", "agent", "evaluate"}
+    assert r["physics"]["library"] == "gymnax" and r["physics"]["env_id"] == "CartPole-v1"
 
 
 def test_agent_trained_only_in_world_models_beats_random_in_the_real_env(tiny_run):
