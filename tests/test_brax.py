@@ -97,3 +97,30 @@ def test_unknown_env_or_backend_is_a_validation_error_listing_the_choices():
         BraxEnvParams(env_id="hoper")
     with pytest.raises(ValidationError, match="'cuda' is not a Brax backend .*generalized, positional, spring, mjx"):
         BraxEnvParams(backend="cuda")
+
+
+def test_a_tiny_hopper_pipeline_runs_end_to_end(tmp_path_factory, stage_cache):
+    import json
+    from pathlib import Path
+
+    from powerkit.data.transitions import Transitions
+    from powerkit.manifest import load_manifest
+    from powerkit.pipeline import run_pipeline
+    from tests.test_transitions import assert_whole_episodes
+
+    tiny = Path(__file__).parents[1] / "experiments" / "tiny" / "hopper.yaml"
+    run = run_pipeline(load_manifest(tiny), out=tmp_path_factory.mktemp("runs") / "hopper", show_progress=False,
+                       cache=stage_cache)
+    r = json.loads((run / "results.json").read_text())
+    assert r["physics"] == {"env_id": "hopper", "library": "brax", "version": r["physics"]["version"],
+                            "backend": "generalized"}
+    data = Transitions.load(run / "dataset.npz")
+    assert len(data) >= 4000 and data.obs_shape == (11,) and data.action.shape[1] == 3
+    assert_whole_episodes(data)
+    # Random hoppers fall: the dataset holds terminations (the env's rule), and episodes cut
+    # by the 200-step limit are timeouts, not terminations.
+    assert data.terminated.sum() > 0
+    assert not (data.terminated & data.timeout).any()
+    assert len(r["world_models"]["val_mse"]) == 2 and np.isfinite(r["world_models"]["val_mse"]).all()
+    # Evaluated in the real physics.
+    assert r["eval"]["env"] == "hopper" and np.isfinite(r["eval"]["return_mean"])
