@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 
 from powerkit.config import Params
 
@@ -24,16 +24,11 @@ class BraxEnvParams(Params):
         "generalized", description=f"Brax physics pipeline: one of {', '.join(BRAX_BACKENDS)}.")
     episode_length: int = Field(1000, ge=1, description="The time limit: a truncation, never a termination.")
 
-    @field_validator("env_id")
+    @field_validator("env_id", "backend")
     @classmethod
-    def _known_env(cls, value: str) -> str:
-        if value not in BRAX_ENVS:
-            raise ValueError(f"{value!r} is not a Brax environment (choices: {', '.join(BRAX_ENVS)})")
-        return value
-
-    @field_validator("backend")
-    @classmethod
-    def _known_backend(cls, value: str) -> str:
-        if value not in BRAX_BACKENDS:
-            raise ValueError(f"{value!r} is not a Brax backend (choices: {', '.join(BRAX_BACKENDS)})")
+    def _a_known_choice(cls, value: str, info: ValidationInfo) -> str:
+        what, choices = {"env_id": ("a Brax environment", BRAX_ENVS),
+                         "backend": ("a Brax backend", BRAX_BACKENDS)}[info.field_name]
+        if value not in choices:
+            raise ValueError(f"{value!r} is not {what} (choices: {', '.join(choices)})")
         return value
