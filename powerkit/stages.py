@@ -184,7 +184,8 @@ class WorldModelsStage(Stage):
     def run(self, ctx, art):
         world_model, data = self.component("world_model"), art["dataset"]
         ensemble = world_model.train(ctx, data.train, self.m.world_model.ensemble)
-        test_rows = int(getattr(world_model.params, "test_max_transitions", 0))
+        # A world model whose params have no test_max_transitions (a plugin's own) gets no test split.
+        test_rows = int(getattr(getattr(world_model, "params", None), "test_max_transitions", 0))
         if data.left_out is not None and len(data.left_out) and test_rows:
             ensemble.measure("test", data.left_out.at_most(test_rows))
         return ensemble
