@@ -13,7 +13,11 @@ also aggregated on its own. Sections:
 - world-model train/validation MSE (and ½·MSE), mean and median over members, steps trained and
   why training stopped, per ratio (Table 3);
 - the exploitation gap: in-model return minus real-env return during training, a single
-  model (``wm``) against the ensemble samplers (Fig. 3).
+  model (``wm``) against the ensemble samplers (Fig. 3);
+- against the references: an agent trained online in the real env (``ppo_online``: no
+  dataset, no ratio) is a row of its own and a horizontal line in the return-vs-ratio plot,
+  and every POWER row's IQM is scored against it and against the curated data's behaviour
+  checkpoints (median and best), each measured from the random policy's return.
 """
 
 from __future__ import annotations
@@ -29,6 +33,15 @@ from powerkit.errors import PowerkitError
 from powerkit.rundir import atomic_write_text
 
 SINGLE_MODEL = "wm"
+REFERENCE = "real_env"  # trained_in of the online baseline
+
+
+def _pct(ratio: float | None) -> str:
+    return "–" if ratio is None else f"{ratio:g}"
+
+
+def _ratio_order(ratio: float | None) -> tuple[bool, float]:
+    return (ratio is None, ratio or 0.0)  # references after the ratios
 
 
 def find_results(dirs: Iterable[Path]) -> list[Path]:
@@ -75,6 +88,9 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
     # models); only the evaluation is required. Fields later versions added (sweep, sampled
     # returns) are optional, so older runs still report.
     ev, wm, agent = r["eval"], r.get("world_models") or {}, r.get("agent") or {}
+    dataset = r.get("dataset") or {}
+    # Older results.json have no trained_in: an agent without a dataset learned online.
+    trained_in = agent.get("trained_in") or ("world_models" if wm else "dataset" if dataset else "real_env")
     seeds = ev.get("seed_return_means") or [ev["return_mean"]]
     sampled = ev.get("seed_return_means_sampled")
     sweep = dict(r.get("sweep") or {})
@@ -86,8 +102,11 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
         "env": r.get("env") or ev.get("env"),
         # A run without a sampler (bc, online PPO) is labelled by its agent.
         "sampler": agent.get("sampler") or agent.get("plugin") or "agent",
-        "ratio": float((r.get("dataset") or {}).get("ratio", 100)),
-        "transitions": (r.get("dataset") or {}).get("transitions"),
+        "trained_in": trained_in,
+        # An online agent saw no dataset: it has no ratio (a reference line across all ratios).
+        "ratio": None if trained_in == REFERENCE else float(dataset.get("ratio", 100)),
+        "transitions": dataset.get("transitions"),
+        "behavior_returns": [float(x) for x in dataset.get("behavior_returns") or []],
         "seed_return_means": [float(x) for x in seeds],
         "seed_return_means_sampled": None if sampled is None else [float(x) for x in sampled],
         "random_return_mean": ev["random_return_mean"],
@@ -132,7 +151,8 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
         cells.setdefault((e["env"], e["sampler"], e["ratio"], _values_key(e["sweep"])), []).append(e)
 
     returns, warnings = [], []
-    for (env, sampler, ratio, values), runs in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1], kv[0][3] != "{}", kv[0][3])):
+    for (env, sampler, ratio, values), runs in sorted(cells.items(), key=lambda kv: (
+            kv[0][0], _ratio_order(kv[0][2]), kv[0][1], kv[0][3] != "{}", kv[0][3])):
         seeds = [s for r in runs for s in r["seed_return_means"]]
         agg = _aggregate(runs, aggregate_seeds)
         by_draw: dict[int, list[dict]] = {}
@@ -150,13 +170,14 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
             [s for r in runs for s in r["seed_return_means_sampled"]]
         gaps = [r["exploitation_gap"] for r in runs if r["exploitation_gap"] is not None]
         names = sorted({r["name"] for r in runs})
-        label = f"{env} / {sampler} / {ratio:g}%" + "".join(f" / {k}={v}" for k, v in runs[0]["sweep"].items())
+        label = f"{env} / {sampler} / {_pct(ratio)}%" + "".join(f" / {k}={v}" for k, v in runs[0]["sweep"].items())
         if len(names) > 1:  # pooled as seeds of one cell, though they came from different manifests
             warnings.append(f"{label} pools runs of {len(names)} manifests "
                             f"({', '.join(names)}); report them from separate directories if they differ "
                             "in more than the seed")
         returns.append({
             "env": env, "sampler": sampler, "ratio": ratio, "sweep": runs[0]["sweep"],
+            "reference": runs[0]["trained_in"] == REFERENCE,
             "transitions": runs[0]["transitions"], "manifests": names,
             "runs": [r["run_dir"] for r in runs], "seeds": len(seeds), "seed_return_means": seeds,
             "iqm": agg["iqm"], "mean": agg["mean"], "median": agg["median"], "draws": draws,
@@ -168,7 +189,7 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
 
     world_models = []
     seen = set()
-    for e in sorted(entries, key=lambda e: (e["env"], e["ratio"], e["seed"], _values_key(e["sweep"]))):
+    for e in sorted(entries, key=lambda e: (e["env"], _ratio_order(e["ratio"]), e["seed"], _values_key(e["sweep"]))):
         # Samplers (and agent settings) of one ratio share the (cached) ensemble; a draw or a
         # swept world-model or dataset setting makes another.
         made_by = {k: v for k, v in e["sweep"].items() if k.split(".")[0] in ("world_model", "dataset")}
@@ -194,8 +215,43 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
     curves = [{"env": e["env"], "sampler": e["sampler"], "ratio": e["ratio"], "sweep": e["sweep"], "seed": e["seed"],
                "run_dir": e["run_dir"], **{k: e["curve"].get(k) for k in ("env_steps", "in_model_return", "real_return")}}
               for e in entries]
+    behavior = _behavior(entries)
     return {"runs": len(entries), "returns": returns, "world_models": world_models, "curves": curves,
+            "behavior": behavior, "against_references": _against_references(returns, behavior),
             "skipped": skipped, "warnings": warnings}
+
+
+def _behavior(entries: list[dict]) -> dict[str, dict]:
+    """Per env, the curated data's behaviour-checkpoint returns (of its first draw: each draw
+    curates its own): median and best, the yardsticks an online baseline and POWER meet."""
+    out: dict[str, dict] = {}
+    for e in sorted(entries, key=lambda e: e["seed"]):
+        if e["behavior_returns"] and e["env"] not in out:
+            b = np.asarray(e["behavior_returns"], np.float64)
+            out[e["env"]] = {"seed": e["seed"], "returns": b.tolist(), "median": float(np.median(b)),
+                             "best": float(b.max())}
+    return out
+
+
+def _score(x: float, random: float, against: float) -> float | None:
+    """``x`` as a fraction of ``against``, both measured from the random policy's return."""
+    return None if against == random else float((x - random) / (against - random))
+
+
+def _against_references(returns: list[dict], behavior: dict[str, dict]) -> list[dict]:
+    """Every row's IQM scored against its env's online baseline(s) and behaviour checkpoints."""
+    out = []
+    for r in returns:
+        refs = [x for x in returns if x["reference"] and x["env"] == r["env"]]
+        if r["reference"] or (not refs and r["env"] not in behavior):
+            continue
+        iqm, random = r["iqm"]["point"], r["random_return_mean"]
+        b = behavior.get(r["env"])
+        out.append({"env": r["env"], "sampler": r["sampler"], "ratio": r["ratio"], "sweep": r["sweep"], "iqm": iqm,
+                    "vs_online": {x["sampler"]: _score(iqm, random, x["iqm"]["point"]) for x in refs},
+                    "vs_median_behavior": None if b is None else _score(iqm, random, b["median"]),
+                    "vs_best_behavior": None if b is None else _score(iqm, random, b["best"])})
+    return out
 
 
 # --- markdown and plots ---------------------------------------------------------------
@@ -248,9 +304,15 @@ def _save(plt, fig, out: Path, name: str) -> str:
 
 
 def _vs_ratio(plt, out: Path, rows: list[dict], value, title: str, ylabel: str, name: str, label,
-              band=None, zero_line: bool = False) -> str:
-    """One line per sampler (and other sweep values) of ``value(row)`` against the data ratio (log axis)."""
+              band=None, zero_line: bool = False, references: list[dict] = ()) -> str:
+    """One line per sampler (and other sweep values) of ``value(row)`` against the data ratio
+    (log axis); ``references`` (rows without a ratio) are horizontal lines across it."""
     fig, ax = plt.subplots(figsize=(6, 4))
+    for i, ref in enumerate(references):
+        color = "black" if i == 0 else f"C{9 - i}"
+        ax.axhline(value(ref), color=color, ls=":", lw=1.5, label=f"{label(ref)} (real env)")
+        if band is not None:
+            ax.axhspan(*band(ref), color=color, alpha=0.08)
     for series in sorted({label(r) for r in rows}):
         pts = sorted((r for r in rows if label(r) == series), key=lambda r: r["ratio"])
         x = [p["ratio"] for p in pts]
@@ -284,7 +346,8 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
     made: dict[str, list[str]] = {}
     envs = sorted({r["env"] for r in report["returns"]})
     for env in envs:
-        rows = [r for r in report["returns"] if r["env"] == env]
+        refs = [r for r in report["returns"] if r["env"] == env and r["reference"]]
+        rows = [r for r in report["returns"] if r["env"] == env and not r["reference"]]
         files = made.setdefault(env, [])
         ratios = sorted({r["ratio"] for r in rows})
         # Return vs data ratio per sampler (Figure 5), and the exploitation gap per sampler
@@ -292,7 +355,7 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
         if len(ratios) > 1:
             files.append(_vs_ratio(plt, out, rows, lambda r: r["iqm"]["point"], f"{env}",
                                    "real-env return (IQM, 95% CI)", f"return_vs_ratio_{_safe(env)}.png", label,
-                                   band=lambda r: (r["iqm"]["ci_low"], r["iqm"]["ci_high"])))
+                                   band=lambda r: (r["iqm"]["ci_low"], r["iqm"]["ci_high"]), references=refs))
         gaps = [r for r in rows if r["exploitation_gap"] is not None]
         if gaps:
             files.append(_vs_ratio(plt, out, gaps, lambda r: r["exploitation_gap"], f"{env}: exploitation gap",
@@ -300,6 +363,8 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
                                    zero_line=True))
         # Learning curves, one panel per ratio: real (solid) and in-model (dashed) return.
         curves = [c for c in report["curves"] if c["env"] == env and c.get("env_steps")]
+        ref_curves = [c for c in curves if c["ratio"] is None]
+        curves = [c for c in curves if c["ratio"] is not None]
         draws = len({c.get("seed", 0) for c in curves}) > 1
         if curves:
             fig, axes = plt.subplots(1, len(ratios), figsize=(4.5 * len(ratios), 3.6), squeeze=False)
@@ -312,7 +377,11 @@ def _plots(report: dict, out: Path) -> dict[str, list[str]]:
                     if c.get("in_model_return"):
                         ax.plot(c["env_steps"], c["in_model_return"], color=color, ls="--",
                                 label=f"{name} in-model")
-                ax.set_title(f"{env}, {ratio:g}% of data")
+                for j, c in enumerate(ref_curves):  # online: its training episodes are real ones
+                    ys = c.get("real_return") or c.get("in_model_return")
+                    ax.plot(c["env_steps"], ys, color="black", ls=":", lw=1.2,
+                            label=f"{label(c)} (real env)" if j == 0 else None)
+                ax.set_title(f"{env}, {_pct(ratio)}% of data")
                 ax.set_xlabel("env steps (in the world models)")
                 ax.set_ylabel("return")
             axes[0][0].legend(fontsize=7)
@@ -346,7 +415,7 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
               + "IQM [95% CI] | mean [95% CI] | median | sampled | random |",
               rule + "---:|---:|---:|" + ("---:|" if drawn else "") + "---|---|---:|---:|---:|"]
     for r in rows:
-        lines.append(f"| {cols(r)}{r['ratio']:g} | {r['transitions']} | {r['seeds']} | "
+        lines.append(f"| {cols(r)}{_pct(r['ratio'])} | {_fmt3(r['transitions'], 'd')} | {r['seeds']} | "
                      + (f"{len(r.get('draws') or [])} | " if drawn else "")
                      + f"{_ci(r['iqm'])} | {_ci(r['mean'])} | {_fmt(r['median']['point'])} | "
                      f"{_fmt(r.get('return_mean_sampled'))} | {_fmt(r['random_return_mean'])} |")
@@ -359,9 +428,9 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
                   rule + "---:|---|---:|---|---|"]
         for r in drawn:
             for d in r["draws"]:
-                lines.append(f"| {cols(r)}{r['ratio']:g} | {d['seed']} | {d['seeds']} | "
+                lines.append(f"| {cols(r)}{_pct(r['ratio'])} | {d['seed']} | {d['seeds']} | "
                              f"{_ci(d['iqm'])} | {_ci(d['mean'])} |")
-            lines.append(f"| {cols(r)}{r['ratio']:g} | pooled | {r['seeds']} | {_ci(r['iqm'])} | {_ci(r['mean'])} |")
+            lines.append(f"| {cols(r)}{_pct(r['ratio'])} | pooled | {r['seeds']} | {_ci(r['iqm'])} | {_ci(r['mean'])} |")
     for env, files in plots.items():
         for f in files:
             lines += ["", f"![{f}]({f})"]
@@ -394,12 +463,49 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
               "exploitable where an ensemble is not: its gap should be the larger.", "",
               "| env | % data | sampler | " + ("sweep | " if swept else "") + "gap | IQM real return |",
               "|---|---:|---|" + ("---|" if swept else "") + "---:|---:|"]
-    for r in sorted(rows, key=lambda r: (r["env"], r["ratio"], r["sampler"] != SINGLE_MODEL, r["sampler"],
+    for r in sorted((r for r in rows if not r["reference"]), key=lambda r: (
+            r["env"], r["ratio"], r["sampler"] != SINGLE_MODEL, r["sampler"],
                                          sweep_text(r.get("sweep")))):
         lines.append(f"| {r['env']} | {r['ratio']:g} | {r['sampler']} | "
                      + (f"{sweep_text(r.get('sweep')) or '–'} | " if swept else "")
                      + f"{_fmt(r['exploitation_gap'])} | {_fmt(r['iqm']['point'])} |")
+    lines += _reference_lines(report, sweep_text)
     return "\n".join(lines) + "\n"
+
+
+def _score_text(x: float | None) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
+def _reference_lines(report: dict, sweep_text) -> list[str]:
+    """The section scoring each row against the online baseline and the behaviour checkpoints."""
+    scored, behavior = report.get("against_references") or [], report.get("behavior") or {}
+    if not scored:
+        return []
+    refs = {(r["env"], r["sampler"]): r for r in report["returns"] if r["reference"]}
+    names = sorted({name for row in scored for name in row["vs_online"]})
+    lines = ["", "## Against the references", "",
+             "Each row's IQM as a fraction of a reference, both measured from the random policy's return "
+             "(1.0: as good as the reference; 0: no better than random). *online*: the same agent trained in the "
+             "real env for the same env steps (no dataset, so no ratio). *behaviour*: the curated data's behaviour "
+             "checkpoints (their median and best mean return; each draw curates its own, the first draw's shown).",
+             ""]
+    for env, b in sorted(behavior.items()):
+        online = "; ".join(f"{name} IQM {_fmt(r['iqm']['point'])} over {r['seeds']} seed(s), "
+                           + ("at least" if r["iqm"]["point"] >= b["median"] else "**below**")
+                           + " the median behaviour checkpoint" for (e, name), r in sorted(refs.items()) if e == env)
+        lines.append(f"- {env}: behaviour checkpoints (draw {b['seed']}) median {_fmt(b['median'])}, best "
+                     f"{_fmt(b['best'])}" + (f"; {online}" if online else "; no online baseline") + ".")
+    swept = any(r.get("sweep") for r in scored)
+    lines += ["", "| env | sampler | " + ("sweep | " if swept else "") + "% data | IQM | "
+              + "".join(f"vs {n} | " for n in names) + "vs median behaviour | vs best behaviour |",
+              "|---|---|" + ("---|" if swept else "") + "---:|---:|" + "---:|" * len(names) + "---:|---:|"]
+    for r in scored:
+        lines.append(f"| {r['env']} | {r['sampler']} | " + (f"{sweep_text(r.get('sweep')) or '–'} | " if swept else "")
+                     + f"{_pct(r['ratio'])} | {_fmt(r['iqm'])} | "
+                     + "".join(f"{_score_text(r['vs_online'].get(n))} | " for n in names)
+                     + f"{_score_text(r['vs_median_behavior'])} | {_score_text(r['vs_best_behavior'])} |")
+    return lines
 
 
 def checked_report(dirs: Iterable[Path]) -> dict[str, Any]:

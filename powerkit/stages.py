@@ -308,6 +308,7 @@ class AgentStage(Stage):
             **({"holdout": agent.holdout} if agent.holdout is not None else {}),
             "agent": {
                 "plugin": self.m.agent.plugin,
+                "trained_in": trained_in(self.resolved.requires),
                 "env_steps": trained.env_steps,
                 "in_model_return_mean": last.get("episode_return_mean"),
                 "sampler": sampler,
@@ -318,6 +319,14 @@ class AgentStage(Stage):
                 "curve": learning_curve(trained.history),
             },
         }
+
+
+def trained_in(requires: frozenset[str]) -> str:
+    """Where an agent learned: ``world_models`` (POWER), ``real_env`` (an online baseline,
+    the report's reference line) or ``dataset`` (offline, e.g. bc)."""
+    if "world_models" in requires:
+        return "world_models"
+    return "real_env" if "real_env" in requires else "dataset"
 
 
 class EvaluateStage(Stage):

@@ -362,3 +362,42 @@ def test_report_rows_are_sweep_values_and_draws_are_shown_apart_and_pooled(tmp_p
     assert f"| CartPole-v1 | dr | – | 5 | 1 | 3 | {plain['draws'][1]['iqm']['point']:.1f} [" in draws
     assert f"| CartPole-v1 | dr | – | 5 | pooled | 6 | {plain['iqm']['point']:.1f} [" in draws
     assert "lr=0.001" not in draws  # only rows with several draws
+
+
+def test_an_online_baseline_is_a_reference_row_and_every_row_is_scored_against_it(tmp_path):
+    from powerkit.report import build_report, render_markdown, write_report
+
+    for ratio, means in ((1.0, [40.0, 50.0]), (100.0, [80.0, 100.0])):
+        write_run(tmp_path, f"dr{ratio:g}", 0, {"dataset.params.ratio": ratio}, means, ratio=ratio)
+    data = json.loads((tmp_path / "dr1" / "results.json").read_text())
+    data["dataset"]["behavior_returns"] = [20.0, 60.0, 120.0]
+    (tmp_path / "dr1" / "results.json").write_text(json.dumps(data))
+    # An agent trained online: no dataset, no world models (an older one has no trained_in).
+    online = {"name": "study", "seed": 0, "sweep": {"agent.plugin": "ppo_online"},
+              "eval": {"env": "CartPole-v1", "return_mean": 100.0, "random_return_mean": 20.0,
+                       "seed_return_means": [100.0, 100.0]},
+              "agent": {"plugin": "ppo_online", "sampler": None,
+                        "curve": {"env_steps": [1, 2], "in_model_return": [30.0, 90.0], "real_return": [25.0, 100.0]}}}
+    (tmp_path / "online").mkdir()
+    (tmp_path / "online" / "results.json").write_text(json.dumps(online))
+
+    report = build_report([tmp_path])
+    ref = report["returns"][-1]  # after the ratios
+    assert ref["reference"] and ref["ratio"] is None and ref["sampler"] == "ppo_online"
+    assert report["behavior"]["CartPole-v1"] == {"seed": 0, "returns": [20.0, 60.0, 120.0], "median": 60.0,
+                                                 "best": 120.0}
+    scored = {r["ratio"]: r for r in report["against_references"]}
+    assert set(scored) == {1.0, 100.0}  # the reference is not scored against itself
+    iqm = scored[1.0]["iqm"]
+    assert scored[1.0]["vs_online"]["ppo_online"] == pytest.approx((iqm - 20.0) / (100.0 - 20.0))
+    assert scored[1.0]["vs_best_behavior"] == pytest.approx((iqm - 20.0) / (120.0 - 20.0))
+    assert scored[1.0]["vs_median_behavior"] == pytest.approx((iqm - 20.0) / (60.0 - 20.0))
+    md = render_markdown(report, {})
+    assert "| CartPole-v1 | ppo_online | agent=ppo_online | – | – | 2 |" in md
+    refs = md[md.index("## Against the references"):]
+    assert "ppo_online IQM 100.0 over 2 seed(s), at least the median behaviour checkpoint" in refs
+    assert f"| CartPole-v1 | dr | 1 | {iqm:.1f} | {scored[1.0]['vs_online']['ppo_online']:.2f} |" in refs
+    gap = md[md.index("## Exploitation gap"):md.index("## Against")]
+    assert "ppo_online" not in gap  # its training episodes are real: there is no gap to show
+    written = write_report([tmp_path], tmp_path / "out")  # the plots draw the reference line
+    assert (tmp_path / "out" / "return_vs_ratio_CartPole-v1.png").exists() and written.exists()
