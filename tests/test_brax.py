@@ -124,3 +124,20 @@ def test_a_tiny_hopper_pipeline_runs_end_to_end(tmp_path_factory, stage_cache):
     assert len(r["world_models"]["val_mse"]) == 2 and np.isfinite(r["world_models"]["val_mse"]).all()
     # Evaluated in the real physics.
     assert r["eval"]["env"] == "hopper" and np.isfinite(r["eval"]["return_mean"])
+
+
+@pytest.mark.parametrize("env_id", ["hopper", "halfcheetah"])
+def test_the_brax_study_runs_the_single_run_manifests_settings(env_id):
+    # The study's header promises the single run's dataset, models and agent (so a run of
+    # experiments/<env>.yaml leaves the study its dataset and 100% ensemble in the cache).
+    from pathlib import Path
+
+    import yaml
+
+    root = Path(__file__).parents[1] / "experiments"
+    single = yaml.safe_load((root / f"{env_id}.yaml").read_text())
+    study = yaml.safe_load((root / "study" / f"brax_{env_id}.yaml").read_text())
+    for section in ("seed", "env", "dataset", "world_model", "sampler", "agent"):
+        assert study[section] == single[section], section
+    online = study["sweep"]["include"][-1]
+    assert online["agent.plugin"] == "ppo_online"  # the reference row, same agent params and budget

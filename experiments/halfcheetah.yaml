@@ -1,0 +1,55 @@
+# POWER on Brax HalfCheetah (generalized physics, 1000-step episodes that never terminate):
+# curate whole episodes from 10 PPO checkpoints (random init to the last), train 5 MLP world
+# models to convergence, train a GRU PPO agent inside them (a random member per episode) and
+# evaluate it zero-shot on real physics.
+#
+# CPU-sized (2 cores), measured 2026-12-17: HalfCheetah's physics is ~3x Hopper's cost here
+# (~2k steps/s at 16-64 envs, docs/performance.md). The behaviour PPO (feed-forward, 32 envs
+# x 128 steps, 10 epochs, lr 3e-4) went from -380 to ~550 (sampled actions; greedy 1,023)
+# in 1M steps and was still improving, so it gets 1.5M here: its last checkpoints are the
+# best of the run, not a plateau (§4.1's "converged" is not reached on this budget).
+# Table 1's 2e6 transitions are 1e6 here. Table 7's HalfCheetah agent (5e7 steps) is in
+# experiments/gpu/brax_halfcheetah.yaml.
+name: halfcheetah
+seed: 0
+
+env:
+  plugin: brax
+  params:
+    env_id: halfcheetah
+
+dataset:
+  plugin: curated
+  params:
+    transitions: 1000000       # Table 1: 2e6
+    checkpoints: 10
+    ppo:
+      total_timesteps: 1500000
+      num_envs: 32
+      num_steps: 128
+      update_epochs: 10
+      num_minibatches: 8
+      lr: 3.0e-4
+
+world_model:
+  plugin: mlp
+  ensemble:
+    members: 5
+  params:
+    hidden_sizes: [200, 200, 200]
+    max_steps: 100000
+
+sampler:
+  plugin: dr
+
+agent:
+  plugin: ppo_rnn
+  params:
+    total_timesteps: 1000000
+    log_chunks: 10
+
+evaluate:
+  plugin: real_env
+  curve_episodes: 4
+  params:
+    episodes: 20

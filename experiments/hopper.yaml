@@ -1,0 +1,56 @@
+# POWER on Brax Hopper (generalized physics, 1000-step episodes): curate whole episodes from
+# 9 PPO checkpoints (random init to converged), train 5 MLP world models to convergence,
+# train a GRU PPO agent inside them (a random member per episode, the hopper's own
+# healthy-state rule ending imagined episodes) and evaluate it zero-shot on real physics.
+#
+# CPU-sized (2 cores), measured 2026-12-17: the behaviour PPO (feed-forward, 32 envs x 128
+# steps, 10 epochs, lr 3e-4 as Table 7's Hopper column) climbs to ~530 by 500k steps and
+# stays there to 1M (episodes ~160 steps: it dives forward), so 800k steps gives the last
+# checkpoints converged (§4.1: stop after one or two); Table 1's 2e6 transitions are 1e6
+# here (collection and world-model epochs are halved; at 1% the models still see 10k).
+# The same GRU PPO online on the real hopper reaches ~600 (sampled actions) in 1M steps, the
+# budget the agent gets here. Table 7's Hopper agent (512 envs, 5e7 steps) is in
+# experiments/gpu/brax_hopper.yaml.
+name: hopper
+seed: 0
+
+env:
+  plugin: brax
+  params:
+    env_id: hopper
+
+dataset:
+  plugin: curated
+  params:
+    transitions: 1000000       # Table 1: 2e6
+    checkpoints: 9
+    ppo:
+      total_timesteps: 800000
+      num_envs: 32
+      num_steps: 128
+      update_epochs: 10
+      num_minibatches: 8
+      lr: 3.0e-4
+
+world_model:
+  plugin: mlp
+  ensemble:
+    members: 5
+  params:
+    hidden_sizes: [200, 200, 200]
+    max_steps: 100000
+
+sampler:
+  plugin: dr
+
+agent:
+  plugin: ppo_rnn
+  params:
+    total_timesteps: 1000000
+    log_chunks: 10
+
+evaluate:
+  plugin: real_env
+  curve_episodes: 4
+  params:
+    episodes: 20

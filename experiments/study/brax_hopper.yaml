@@ -1,0 +1,63 @@
+# The Brax study, Hopper (paper §5.3, Figure 6; Table 3's Hopper rows; the exploitation gap):
+# the samplers that pick a member per episode (wm: one model; dr) against those that pick
+# one every step (dr_step) or with a probability (dr_prob), at the two sparse ratios, dr at
+# 100%, and the same GRU PPO trained online on the real hopper for the same 1M env steps
+# (the report's reference row and line; it must reach the median behaviour checkpoint).
+# Dataset, world models and agent settings are experiments/hopper.yaml's (a run of that
+# manifest with the same --cache leaves this study its dataset and 100% ensemble); its header
+# says what was measured. 3 agent seeds per cell, 20 real episodes each.
+#
+#   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
+#     --out runs/brax --report
+name: study-brax-hopper
+seed: 0
+
+env:
+  plugin: brax
+  params:
+    env_id: hopper
+
+dataset:
+  plugin: curated
+  params:
+    transitions: 1000000       # Table 1: 2e6
+    checkpoints: 9
+    ppo:
+      total_timesteps: 800000
+      num_envs: 32
+      num_steps: 128
+      update_epochs: 10
+      num_minibatches: 8
+      lr: 3.0e-4
+
+world_model:
+  plugin: mlp
+  ensemble:
+    members: 5
+  params:
+    hidden_sizes: [200, 200, 200]
+    max_steps: 100000
+
+sampler:
+  plugin: dr
+
+agent:
+  plugin: ppo_rnn
+  params:
+    total_timesteps: 1000000
+    log_chunks: 10
+
+evaluate:
+  plugin: real_env
+  seeds: 3
+  curve_episodes: 4
+  params:
+    episodes: 20
+
+sweep:
+  sampler.plugin: [wm, dr, dr_step, dr_prob]
+  dataset.params.ratio: [1, 5]
+  include:
+    - {sampler.plugin: dr, dataset.params.ratio: 100}
+    # The online baseline: the same agent and budget in the real env (no dataset, models or sampler).
+    - {agent.plugin: ppo_online, sampler.plugin: dr, dataset.params.ratio: 100}
