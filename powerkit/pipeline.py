@@ -91,9 +91,11 @@ def run_pipeline(
     from identical inputs by an earlier run is reused instead of recomputed. ``sweep``: the
     sweep cell's values (override key -> value), recorded in ``results.json`` for reports.
     """
-    from powerkit.xla import configure_xla
+    from powerkit.xla import configure_xla, use_compilation_cache
 
     configure_xla()
+    if cache is not None:
+        use_compilation_cache(Path(cache) / "xla")
     run_dir = prepare_run_dir(resolved, out)
     record, logger, stage_cache = StageRecord(run_dir), RunLogger(run_dir), StageCache(cache)
     root_key = jax.random.PRNGKey(resolved.manifest.seed)

@@ -33,3 +33,17 @@ def configure_xla() -> None:
             f"XLA_FLAGS='{FLAG}=false'.", RuntimeWarning, stacklevel=2)
         return
     os.environ["XLA_FLAGS"] = f"{flags} {FLAG}=false".strip()
+
+
+def use_compilation_cache(folder) -> None:
+    """Keep compiled programs in ``folder`` (JAX's persistent compilation cache), unless the
+    user chose a cache already. The cells of a study compile the same programs (an
+    evaluation, a Brax physics scan, curation's collection) with the same shapes: on 2 cores
+    a Brax program takes a minute to compile and seconds to load."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    # Small programs compile faster than they load; keep only the costly ones.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)

@@ -87,3 +87,14 @@ def test_the_cache_keys_params_with_their_defaults_filled_in():
     assert other[0] == base[0] and other[1] != base[1]
     assert keys("world_model.project_observations=false") == base  # how the agent's envs step only
     assert keys("dataset.params.ppo.ent_coef=0.02")[0] != base[0]
+
+
+def test_a_run_leaves_a_compilation_cache_the_process_chose_alone(tmp_path):
+    import jax
+
+    from powerkit.xla import use_compilation_cache
+
+    chosen = jax.config.jax_compilation_cache_dir  # the suite's (conftest)
+    assert chosen
+    use_compilation_cache(tmp_path / "xla")
+    assert jax.config.jax_compilation_cache_dir == chosen
