@@ -88,7 +88,9 @@ def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs
     carry, parts = start_collection(real_env, policy, key, num_envs), []
     for r in range(max_rounds):
         carry, rows = collect_fn(params, carry, jax.random.fold_in(key, r + 1))
-        parts.append(jax.device_get(rows))
+        rows = jax.device_get(rows)
+        _refuse_nonfinite(rows, real_env.env_id, r, round_steps)
+        parts.append(rows)
         rows = {k: np.concatenate([p[k] for p in parts]) for k in ROW_FIELDS}
         episodes = complete_episodes(rows)
         lengths = np.cumsum([e - s + 1 for e, _, s in episodes])
@@ -97,6 +99,18 @@ def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs
             return _episode_rows(rows, keep)
     raise PowerkitError(f"dataset: {max_rounds} rounds of {round_steps} steps finished fewer than {quota} "
                         f"transitions of whole episodes on {real_env.env_id}; does the env have a time limit?")
+
+
+def _refuse_nonfinite(rows: dict[str, np.ndarray], env_id: str, round_index: int, round_steps: int) -> None:
+    """Stop collection at the first NaN/inf the env returned, naming where it happened."""
+    flat = [np.asarray(rows[k]).reshape(*np.shape(rows[k])[:2], -1) for k in ("obs", "next_obs", "reward")]
+    bad = ~np.all([np.isfinite(x).all(-1) for x in flat], axis=0)  # [T, N]
+    if bad.any():
+        t, n = (int(i[0]) for i in np.nonzero(bad))
+        raise PowerkitError(
+            f"dataset: {env_id} returned NaN or inf at collection step {round_index * round_steps + t} of env "
+            f"{n} ({int(bad.sum())} such steps in this round): the physics blew up (Brax: try another "
+            "env.params.backend). Nothing is saved for this dataset; stages before it are kept.")
 
 
 def _episode_rows(rows: dict[str, np.ndarray], episodes: list[tuple[int, int, int]]) -> dict[str, np.ndarray]:
@@ -156,7 +170,7 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
             checkpoints.append(state.params)
             progress(i, {"episode_return_mean": summary["episode_return_mean"]})
 
-        train_ppo(cfg, batch_env, k_ppo, network=network, on_chunk=keep)
+        train_ppo(cfg, batch_env, k_ppo, network=network, on_chunk=keep, stage="dataset (behaviour PPO)")
     checkpoints = checkpoints[: params.checkpoints]
 
     quota = math.ceil(params.transitions / len(checkpoints))

@@ -10,6 +10,7 @@ import jax
 import numpy as np
 
 from powerkit.agents.policy import Policy, RandomPolicy, TrainedAgent
+from powerkit.errors import PowerkitError
 from powerkit.evaluate.episodes import real_env_episodes
 from powerkit.evaluate.params import RealEnvEvalParams
 
@@ -53,6 +54,12 @@ def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> di
     rand = jax.jit(lambda key: real_env_episodes(env, RandomPolicy(env.action_spec), None, key,
                                                  params.episodes, False))
     random_returns, _ = jax.device_get(rand(k_eval))
+    for name, values in (("the agent's greedy", returns), ("the agent's sampled", sampled), ("a random", random_returns)):
+        if not np.isfinite(values).all():
+            raise PowerkitError(
+                f"evaluate: {int((~np.isfinite(values)).sum())} of {np.size(values)} real-env episodes of "
+                f"{name} policy on {env.env_id} returned NaN or inf: the physics blew up (Brax: try another "
+                "env.params.backend). The trained agent is kept; run again to resume at evaluation.")
     seed_means, sampled_seed_means = returns.mean(1), sampled.mean(1)
     return {
         "env": env.env_id,

@@ -251,7 +251,12 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
             ),
         )
         n_finished = traj.done.sum()
+        # Steps whose observation or reward is NaN/inf: physics that blew up (Brax can), or a
+        # broken model; the host stops the run naming it instead of training on garbage.
+        flat_obs = traj.obs.reshape(*traj.obs.shape[:2], -1)
+        nonfinite = ~(jnp.isfinite(flat_obs).all(-1) & jnp.isfinite(traj.reward))
         metrics = {
+            "env/nonfinite_steps": nonfinite.sum(),
             "loss/total": losses[0].mean(), "loss/value": losses[1].mean(),
             "loss/actor": losses[2].mean(), "loss/entropy": losses[3].mean(),
             "loss/approx_kl": losses[4].mean(),
@@ -274,7 +279,7 @@ def make_chunk(update: Callable, updates_per_chunk: int) -> Callable:
 
 
 # Per-update counts a chunk's summary adds up (``episodes`` too) instead of averaging.
-SUMMED_METRICS = ("sampler/episodes_started",)
+SUMMED_METRICS = ("sampler/episodes_started", "env/nonfinite_steps")
 
 
 def summarise_chunk(metrics: dict[str, np.ndarray]) -> dict[str, float]:
@@ -316,6 +321,7 @@ def train_ppo(
     seeds: int = 1,
     vmap_seeds: bool = True,
     on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], bool | None] | None = None,
+    stage: str = "agent",
 ) -> TrainedAgent:
     """Train PPO on ``env``; ``on_chunk(i, plan, summary, state)`` runs on the host between
     chunks and may return True to stop training there.
@@ -323,7 +329,8 @@ def train_ppo(
     ``seeds > 1`` trains that many independent agents (own init, own env and sampler
     states; the env's weights are shared, not copied per seed): vmapped in one program,
     or with ``vmap_seeds=False`` one after another through the single-seed program, chunk
-    by chunk, so ``on_chunk`` sees the same stacked state either way.
+    by chunk, so ``on_chunk`` sees the same stacked state either way. ``stage`` names the
+    pipeline stage in errors (NaN from the env, a non-finite loss).
     """
     plan = plan_ppo(cfg)
     init, update = make_ppo(cfg, env, network)
@@ -338,9 +345,15 @@ def train_ppo(
         metrics = jax.device_get(metrics)
         summary = summarise_chunk(metrics) if seeds == 1 else summarise_seeds(metrics, seeds)
         summary["env_steps"] = (i + 1) * plan.updates_per_chunk * plan.steps_per_update
+        if np.sum(summary.get("env/nonfinite_steps", 0)):
+            raise PowerkitError(
+                f"{stage}: the env returned NaN or inf (an observation or a reward) on "
+                f"{int(np.sum(summary['env/nonfinite_steps']))} steps of the chunk ending at env step "
+                f"{summary['env_steps']}: the physics blew up or the env is broken (Brax: try another "
+                "env.params.backend). Stages that finished before this one are kept; run again to resume.")
         if not np.isfinite(summary["loss/total"]):
             raise PowerkitError(
-                f"agent: PPO loss became {summary['loss/total']} after {summary['env_steps']} env steps; "
+                f"{stage}: PPO loss became {summary['loss/total']} after {summary['env_steps']} env steps; "
                 "try a lower agent.params.lr or max_grad_norm"
             )
         history.append(summary)
