@@ -163,5 +163,9 @@ def test_curate_dataset_records_whole_episodes_of_every_checkpoint(cartpole_env)
     ends_by_limit = data.timeout.sum()
     assert ends_by_limit == (lengths == 500).sum()
     assert (lengths <= 500).all()
-    # The behaviour PPO ran: its one chunk was reported as progress.
-    assert [stage for stage, *_ in ctx.logged] == ["dataset: behaviour PPO"]
+    # The behaviour PPO ran (its one chunk reported as progress), then each checkpoint's
+    # collection with its behaviour return and the transitions it gave.
+    assert [stage for stage, *_ in ctx.logged] == ["dataset: behaviour PPO"] + ["dataset: collecting episodes"] * 2
+    collected = [metrics for stage, _, metrics in ctx.logged[1:]]
+    assert [m["behavior_return"] for m in collected] == data.behavior_returns
+    assert sum(m["behavior_transitions"] for m in collected) == len(data)

@@ -178,10 +178,13 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     collect_fn = jax.jit(lambda p, c, k: collect_more(env, policy, p, c, k, round_steps))
     eval_fn = jax.jit(lambda p, k: real_env_episodes(env, policy, p, k, BEHAVIOR_EVAL_EPISODES, False)[0])
     parts, behavior_returns = [], []
+    # On slow physics collection is most of the stage (Brax HalfCheetah: minutes per checkpoint).
+    progress = ctx.progress_callback("dataset: collecting episodes", len(checkpoints))
     for i, p in enumerate(checkpoints):
         parts.append(collect_episodes(env, policy, p, jax.random.fold_in(k_collect, i), quota,
                                       collect_fn=collect_fn))
         behavior_returns.append(float(np.mean(eval_fn(p, jax.random.fold_in(k_eval, i)))))
+        progress(i, {"behavior_return": behavior_returns[-1], "behavior_transitions": len(parts[-1]["obs"])})
     dataset = episodes_to_transitions(
         parts, env.action_spec, k_shuffle, env_id=env.env_id, behavior_returns=behavior_returns,
         source=f"curated: whole episodes of {len(checkpoints)} PPO checkpoints on {env.env_id}")
