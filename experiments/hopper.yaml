@@ -11,6 +11,12 @@
 # The same GRU PPO online on the real hopper reaches ~600 (sampled actions) in 1M steps, the
 # budget the agent gets here. Table 7's Hopper agent (512 envs, 5e7 steps) is in
 # experiments/gpu/brax_hopper.yaml.
+#
+# Measured 2026-12-17 (seed 0, other runs sharing the cores for the first two stages):
+# real-env return 381.9 +- 20.4 greedy over 20 episodes (398.6 sampled; random 15.8), the
+# online GRU PPO 645.9 on 1M real steps; behaviour checkpoints 16 -> 447 (median 382).
+# Stage seconds: dataset 1,815, world models 1,183 (patience stopped all 5), agent 225,
+# evaluate 122 -- about 55 minutes; alone on the 2 cores it should take well under that.
 name: hopper
 seed: 0
 
