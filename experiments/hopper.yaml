@@ -16,7 +16,7 @@
 # real-env return 381.9 +- 20.4 greedy over 20 episodes (398.6 sampled; random 15.8), the
 # online GRU PPO 645.9 on 1M real steps; behaviour checkpoints 16 -> 447 (median 382).
 # Stage seconds: dataset 1,815, world models 1,183 (patience stopped all 5), agent 225,
-# evaluate 122 -- about 55 minutes; alone on the 2 cores it should take well under that.
+# evaluate 122 -- about 55 minutes with that sharing (not yet timed alone).
 name: hopper
 seed: 0
 
