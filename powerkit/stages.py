@@ -134,7 +134,8 @@ class Dataset:
 
 
 class DatasetStage(Stage):
-    name, files, version = "dataset", ("dataset.npz",), 3  # 3: curation records whole episodes
+    # 3: curation records whole episodes; 4: more envs where the quota holds full-length episodes
+    name, files, version = "dataset", ("dataset.npz",), 4
 
     def needed(self):
         return "dataset" in self.resolved.requires

@@ -169,3 +169,33 @@ def test_curate_dataset_records_whole_episodes_of_every_checkpoint(cartpole_env)
     collected = [metrics for stage, _, metrics in ctx.logged[1:]]
     assert [m["behavior_return"] for m in collected] == data.behavior_returns
     assert sum(m["behavior_transitions"] for m in collected) == len(data)
+
+
+def test_collection_rounds_fit_whole_full_length_episodes():
+    from powerkit.data.curation import collection_plan
+
+    # Short quotas: 64 envs, the quota's share each (episodes that end early finish anyway).
+    assert collection_plan(1_500, 500) == (64, 24)
+    # HalfCheetah-like: 1000-step episodes that never end early. 64 envs for 1,563 steps
+    # would finish 64 episodes, then 128 after a second round, dropping 64 unfinished ones;
+    # 100 envs for 1,000 steps finish exactly the quota's 100 episodes in one round.
+    assert collection_plan(100_000, 1_000) == (100, 1_000)
+    assert collection_plan(111_112, 1_000) == (112, 1_000)  # 112 episodes, the last crosses the quota
+    assert collection_plan(250_000, 1_000) == (84, 3_000)  # three whole episodes per env
+    envs, steps = collection_plan(200_000, 200)
+    assert envs * steps >= 200_000 and steps % 200 == 0
+    # And in a collection: episodes that always run to the limit fill the quota exactly,
+    # in one round (a second round would call the program twice).
+    from powerkit.data.curation import collect_episodes, collect_more
+
+    env, calls = CounterEnv(max_steps=10, short_prob=0.0), []
+    envs, steps = collection_plan(100, env.max_steps, num_envs=4)
+    assert (envs, steps) == (5, 20)
+    program = jax.jit(lambda p, c, k: collect_more(env, ZeroPolicy(), p, c, k, steps))
+
+    def counted(p, c, k):
+        calls.append(1)
+        return program(p, c, k)
+
+    rows = collect_episodes(env, ZeroPolicy(), None, jax.random.PRNGKey(0), 100, num_envs=4, collect_fn=counted)
+    assert len(rows["obs"]) == 100 and rows["truncated"].sum() == 10 and len(calls) == 1

@@ -74,15 +74,32 @@ def complete_episodes(rows: dict[str, np.ndarray]) -> list[tuple[int, int, int]]
     return sorted(episodes)
 
 
+def collection_plan(quota: int, max_steps: int, num_envs: int = COLLECT_ENVS) -> tuple[int, int]:
+    """``(envs, steps per round)`` to collect ``quota`` rows of whole episodes.
+
+    ``num_envs`` envs for ``ceil(quota / num_envs)`` steps, unless the quota holds at least
+    one full-length episode per env: then as many envs as full-length episodes fit, for
+    whole multiples of ``max_steps``, so that envs whose episodes run to the time limit
+    (HalfCheetah never terminates) finish their episodes in the first round instead of
+    leaving up to a round's worth of unfinished ones to drop (2e5 steps collected for 1e5
+    kept, with 64 envs and 1000-step episodes)."""
+    per_env = quota // (num_envs * max_steps)
+    if per_env < 1:
+        return num_envs, max(1, math.ceil(quota / num_envs))
+    envs = math.ceil(quota / (per_env * max_steps))
+    return envs, max(math.ceil(quota / envs), per_env * max_steps)
+
+
 def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs: int = COLLECT_ENVS,
                      collect_fn=None, max_rounds: int = 1000) -> dict[str, np.ndarray]:
     """Whole episodes, in the order they finish, until they hold at least ``quota`` rows.
 
-    The envs run in rounds of ``ceil(quota / num_envs)`` steps until enough episodes have
+    The envs run in rounds (``collection_plan``: ``num_envs`` envs for ``ceil(quota /
+    num_envs)`` steps, or more envs for whole episode lengths) until enough episodes have
     finished; the episode that crosses the quota is kept whole, the unfinished ones are
     dropped. Rows come episode after episode (``links[r]``: row r+1 continues row r's
     episode), with ``episode`` (0, 1, ... in finishing order) and ``is_start``."""
-    round_steps = max(1, math.ceil(quota / num_envs))
+    num_envs, round_steps = collection_plan(quota, real_env.max_steps, num_envs)
     if collect_fn is None:
         collect_fn = jax.jit(lambda p, c, k: collect_more(real_env, policy, p, c, k, round_steps))
     carry, parts = start_collection(real_env, policy, key, num_envs), []
@@ -174,7 +191,7 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     checkpoints = checkpoints[: params.checkpoints]
 
     quota = math.ceil(params.transitions / len(checkpoints))
-    round_steps = max(1, math.ceil(quota / COLLECT_ENVS))
+    _, round_steps = collection_plan(quota, env.max_steps)
     collect_fn = jax.jit(lambda p, c, k: collect_more(env, policy, p, c, k, round_steps))
     eval_fn = jax.jit(lambda p, k: real_env_episodes(env, policy, p, k, BEHAVIOR_EVAL_EPISODES, False)[0])
     parts, behavior_returns = [], []
