@@ -10,6 +10,13 @@
 # best of the run, not a plateau (§4.1's "converged" is not reached on this budget).
 # Table 1's 2e6 transitions are 1e6 here. Table 7's HalfCheetah agent (5e7 steps) is in
 # experiments/gpu/brax_halfcheetah.yaml.
+#
+# Measured 2026-12-17 (dataset stage only; it was stopped there): behaviour returns of the
+# 10 checkpoints -405 -> -206 -> -246 -> -36 -> 169 -> 372 -> 525 -> 615 -> 735 -> 765
+# (median 271); the online GRU PPO reached 1,713 greedy on 1M real steps. The stage took
+# 3,858 s with three other runs on the cores and before curation stopped collecting
+# HalfCheetah's episodes twice; its time alone is not measured. World models, agent and
+# evaluation of this manifest have not run yet.
 name: halfcheetah
 seed: 0
 
