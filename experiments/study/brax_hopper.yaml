@@ -5,7 +5,9 @@
 # (the report's reference row and line; it must reach the median behaviour checkpoint).
 # Dataset, world models and agent settings are experiments/hopper.yaml's (a run of that
 # manifest with the same --cache leaves this study its dataset and 100% ensemble); its header
-# says what was measured. 3 agent seeds per cell, 20 real episodes each.
+# says what was measured. 3 agent seeds per cell, 20 real episodes each. Not run yet
+# (2026-12-17): scaled from stage times measured with the cores shared, the two Brax
+# studies take 6-11 hours together; time one cell alone before running them.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
