@@ -239,11 +239,12 @@ def _score(x: float, random: float, against: float) -> float | None:
 
 
 def _against_references(returns: list[dict], behavior: dict[str, dict]) -> list[dict]:
-    """Every row's IQM scored against its env's online baseline(s) and behaviour checkpoints."""
+    """Every row's IQM scored against its env's online baseline(s) and behaviour checkpoints
+    (an online baseline's own row against the behaviour checkpoints only)."""
     out = []
     for r in returns:
-        refs = [x for x in returns if x["reference"] and x["env"] == r["env"]]
-        if r["reference"] or (not refs and r["env"] not in behavior):
+        refs = [x for x in returns if x["reference"] and x["env"] == r["env"] and x is not r]
+        if not refs and r["env"] not in behavior:
             continue
         iqm, random = r["iqm"]["point"], r["random_return_mean"]
         b = behavior.get(r["env"])

@@ -387,7 +387,9 @@ def test_an_online_baseline_is_a_reference_row_and_every_row_is_scored_against_i
     assert report["behavior"]["CartPole-v1"] == {"seed": 0, "returns": [20.0, 60.0, 120.0], "median": 60.0,
                                                  "best": 120.0}
     scored = {r["ratio"]: r for r in report["against_references"]}
-    assert set(scored) == {1.0, 100.0}  # the reference is not scored against itself
+    assert set(scored) == {1.0, 100.0, None}
+    # The online baseline is scored against the behaviour checkpoints, not against itself.
+    assert scored[None]["vs_online"] == {} and scored[None]["vs_best_behavior"] == pytest.approx(0.8)
     iqm = scored[1.0]["iqm"]
     assert scored[1.0]["vs_online"]["ppo_online"] == pytest.approx((iqm - 20.0) / (100.0 - 20.0))
     assert scored[1.0]["vs_best_behavior"] == pytest.approx((iqm - 20.0) / (120.0 - 20.0))
@@ -396,7 +398,8 @@ def test_an_online_baseline_is_a_reference_row_and_every_row_is_scored_against_i
     assert "| CartPole-v1 | ppo_online | agent=ppo_online | – | – | 2 |" in md
     refs = md[md.index("## Against the references"):]
     assert "ppo_online IQM 100.0 over 2 seed(s), at least the median behaviour checkpoint" in refs
-    assert f"| CartPole-v1 | dr | 1 | {iqm:.1f} | {scored[1.0]['vs_online']['ppo_online']:.2f} |" in refs
+    assert "| CartPole-v1 | ppo_online | agent=ppo_online | – | 100.0 | – | 2.00 | 0.80 |" in refs
+    assert f"| CartPole-v1 | dr | – | 1 | {iqm:.1f} | {scored[1.0]['vs_online']['ppo_online']:.2f} |" in refs
     gap = md[md.index("## Exploitation gap"):md.index("## Against")]
     assert "ppo_online" not in gap  # its training episodes are real: there is no gap to show
     written = write_report([tmp_path], tmp_path / "out")  # the plots draw the reference line
