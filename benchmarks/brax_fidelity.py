@@ -21,7 +21,6 @@ from powerkit.xla import configure_xla
 configure_xla()
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from common import emit_summary, print_table
