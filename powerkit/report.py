@@ -33,7 +33,7 @@ from powerkit.errors import PowerkitError
 from powerkit.rundir import atomic_write_text
 
 SINGLE_MODEL = "wm"
-REFERENCE = "real_env"  # trained_in of the online baseline
+REFERENCE = "real_env"  # trained_in (powerkit.stages.trained_in) of an online baseline
 
 
 def _pct(ratio: float | None) -> str:
