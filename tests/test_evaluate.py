@@ -42,3 +42,39 @@ def test_greedy_and_sampled_returns_are_reported_apart(cartpole_env):
     # With deterministic: false the plain fields are the sampled evaluation too.
     sampled = evaluate_real_env(RealEnvEvalParams(episodes=16, deterministic=False), Ctx(cartpole_env), agent)
     assert sampled["return_mean"] == sampled["return_mean_sampled"] == ev["return_mean_sampled"]
+
+
+def test_episodes_stop_at_the_last_episodes_end_with_the_fixed_length_loops_results(cartpole_env):
+    """``run_episodes`` stops once every episode has ended (a coin-flipping CartPole falls in
+    tens of its 500 steps), with the returns and lengths a loop over all 500 steps gives."""
+    from powerkit.evaluate.episodes import run_episodes
+
+    env, policy, episodes, key = cartpole_env, BalancerOrCoin(), 8, jax.random.PRNGKey(3)
+    calls = []
+
+    def counted_step(keys, state, action):
+        jax.debug.callback(lambda: calls.append(1))
+        return jax.vmap(env.step)(keys, state, action)
+
+    returns, lengths = jax.jit(lambda k: run_episodes(jax.vmap(env.reset), counted_step, env.action_spec,
+                                                      env.max_steps, policy, None, k, episodes, False))(key)
+
+    def fixed_length(key):  # every env steps max_steps times, ended episodes masked
+        k_reset, k_run = jax.random.split(key)
+        obs, state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+
+        def body(c, k):
+            obs, state, alive, ret, length = c
+            k_act, k_env = jax.random.split(k)
+            action, _ = policy.act(None, None, obs, k_act, False)
+            obs, state, reward, terminated, truncated, _ = jax.vmap(env.step)(
+                jax.random.split(k_env, episodes), state, env.action_spec.to_env(action))
+            return (obs, state, alive * (1.0 - (terminated | truncated)), ret + reward * alive, length + alive), None
+
+        init = (obs, state, jnp.ones(episodes), jnp.zeros(episodes), jnp.zeros(episodes))
+        return jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))[0][3:]
+
+    ref_returns, ref_lengths = jax.jit(fixed_length)(key)
+    np.testing.assert_array_equal(returns, ref_returns)
+    np.testing.assert_array_equal(lengths, ref_lengths)
+    assert len(calls) == int(np.max(lengths)) < env.max_steps

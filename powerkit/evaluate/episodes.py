@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from powerkit.agents.policy import Policy
+from powerkit.envs.base import batch_step
 from powerkit.envs.spaces import ActionSpec
 
 # reset(keys [E]) -> (obs, state);  step(keys [E], state, action) -> gymnax's six values
@@ -19,29 +20,37 @@ def run_episodes(reset: ResetFn, step: StepFn, action_spec: ActionSpec, max_step
                  params: Any, key: jax.Array, episodes: int, deterministic: bool) -> tuple[jax.Array, jax.Array]:
     """Returns and lengths of ``episodes`` episodes, each run to its end (at most ``max_steps``).
 
-    Every env steps ``max_steps`` times; steps after an episode's end (the env has reset)
-    are masked out of its return, so one fixed-length scan serves every episode."""
+    The envs step together until every episode has ended or ``max_steps`` is reached;
+    steps after an episode's end (the env has reset) are masked out of its return. The loop
+    stops at the last episode's end instead of running ``max_steps``: a random hopper falls
+    in ~20 of its 1000 steps, so evaluating it costs 1/50 of the physics a fixed-length loop
+    would (step ``i`` takes the ``i``-th of ``max_steps`` keys either way: same results)."""
     k_reset, k_run = jax.random.split(key)
     obs, state = reset(jax.random.split(k_reset, episodes))
+    step_keys = jax.random.split(k_run, max_steps)
 
-    def body(c, key):
-        obs, state, carry, alive, ret, length = c
-        k_act, k_env = jax.random.split(key)
+    def body(c):
+        i, obs, state, carry, alive, ret, length = c
+        k_act, k_env = jax.random.split(step_keys[i])
         action, carry = policy.act(params, carry, obs, k_act, deterministic)
         obs, state, reward, terminated, truncated, _ = step(
             jax.random.split(k_env, episodes), state, action_spec.to_env(action))
         ret = ret + reward * alive
         length = length + alive
         alive = alive * (1.0 - (terminated | truncated))
-        return (obs, state, carry, alive, ret, length), None
+        return i + 1, obs, state, carry, alive, ret, length
 
-    init = (obs, state, policy.initial_carry(episodes), jnp.ones(episodes), jnp.zeros(episodes), jnp.zeros(episodes))
-    (_, _, _, _, ret, length), _ = jax.lax.scan(body, init, jax.random.split(k_run, max_steps))
+    def running(c):
+        return (c[0] < max_steps) & jnp.any(c[4] > 0)
+
+    init = (jnp.zeros((), jnp.int32), obs, state, policy.initial_carry(episodes), jnp.ones(episodes),
+            jnp.zeros(episodes), jnp.zeros(episodes))
+    *_, ret, length = jax.lax.while_loop(running, body, init)
     return ret, length
 
 
 def real_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes: int,
                       deterministic: bool) -> tuple[jax.Array, jax.Array]:
     """``run_episodes`` in a real env (an ``Env``: ``reset(key)``, ``step(key, state, action)``)."""
-    return run_episodes(jax.vmap(env.reset), jax.vmap(env.step), env.action_spec, env.max_steps,
+    return run_episodes(jax.vmap(env.reset), batch_step(env), env.action_spec, env.max_steps,
                         policy, params, key, episodes, deterministic)
