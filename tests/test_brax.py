@@ -66,6 +66,31 @@ def test_the_adapter_obeys_the_batch_env_contract(hopper_rollout):
     assert not np.allclose(obs[done], final_obs[done])
 
 
+def test_batch_step_resets_only_where_needed_and_matches_the_vmapped_step(registry):
+    """``BraxEnv.batch_step`` (what every batched caller uses) skips the reset in steps where
+    no episode ended; from the same state and keys it returns what ``vmap(step)`` returns."""
+    env = make_brax_env(BraxEnvParams(env_id="hopper", episode_length=30), registry)
+    steps = 70  # past the 30-step limit twice: terminations, truncations, steps where none ended
+
+    @jax.jit
+    def both(key):
+        _, state = jax.vmap(env.reset)(jax.random.split(key, NUM_ENVS))
+
+        def body(state, k):
+            ka, ks = jax.random.split(k)
+            keys, action = jax.random.split(ks, NUM_ENVS), env.action_spec.random(ka, NUM_ENVS)
+            ref, out = jax.vmap(env.step)(keys, state, action), env.batch_step(keys, state, action)
+            return ref[1], ((ref[0], ref[2], ref[3], ref[4]), (out[0], out[2], out[3], out[4]))
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))[1]
+
+    ref, out = jax.tree.map(np.asarray, both(jax.random.PRNGKey(0)))
+    done = ref[2] | ref[3]
+    assert ref[2].any() and ref[3].any() and (~done.any(axis=1)).any()
+    for name, a, b in zip(("obs", "reward", "terminated", "truncated"), out, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=name)
+
+
 def test_results_name_the_physics(registry):
     env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="positional"), registry)
     described = env.describe()

@@ -21,6 +21,7 @@ from powerkit.agents.ppo.networks import build_network
 from powerkit.agents.ppo.train import make_ppo, train_ppo
 from powerkit.data.params import CuratedDatasetParams
 from powerkit.data.transitions import Transitions, frames_once
+from powerkit.envs.base import batch_step
 from powerkit.errors import PowerkitError
 from powerkit.evaluate.episodes import real_env_episodes
 
@@ -52,7 +53,7 @@ def collect_more(real_env, policy: Policy, params, start, key, num_steps: int):
         k_act, k_env = jax.random.split(key)
         action, carry = policy.act(params, carry, obs, k_act, False)
         action = real_env.action_spec.to_env(action)
-        next_obs, state, reward, terminated, truncated, info = jax.vmap(real_env.step)(
+        next_obs, state, reward, terminated, truncated, info = batch_step(real_env)(
             jax.random.split(k_env, num_envs), state, action
         )
         row = {"obs": obs, "action": action, "reward": reward, "next_obs": info["final_observation"],

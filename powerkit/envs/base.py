@@ -35,9 +35,19 @@ class Env(Protocol):
         """gymnax's six values: ``obs, state, reward, terminated, truncated, info`` with
         auto-reset; ``info["final_observation"]`` is the observation the step reached."""
 
+    # Optional: ``batch_step(keys [N], state, action)``, the same as ``vmap(step)``, for an
+    # env that can do a batch cheaper than its vmapped step (see ``batch_step`` below).
+
     def observation_space(self) -> Any: ...
 
     def action_space(self) -> Any: ...
 
     def describe(self) -> dict[str, Any]:
         """What identifies the physics (id, backend, library version), for results.json."""
+
+
+def batch_step(env: Env) -> Callable[[jax.Array, Any, jax.Array], tuple]:
+    """``step`` over a batch (keys, states and actions ``[N, ...]``): the env's own
+    ``batch_step`` where it has one (Brax resets only in the steps where an episode ended),
+    else ``vmap(env.step)``. Both return the same values."""
+    return getattr(env, "batch_step", None) or jax.vmap(env.step)

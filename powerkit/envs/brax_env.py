@@ -46,15 +46,26 @@ class BraxEnv:
         return physics.obs, BraxEnvState(physics, jnp.zeros((), jnp.int32))
 
     def step(self, key: jax.Array, state: BraxEnvState, action: jax.Array):
+        physics, t, terminated, truncated = self._advance(state, action)
+        obs, next_state = _reset_where(terminated | truncated, self.reset(key), (physics.obs, BraxEnvState(physics, t)))
+        return obs, next_state, physics.reward, terminated, truncated, {"final_observation": physics.obs}
+
+    def batch_step(self, keys: jax.Array, state: BraxEnvState, action: jax.Array):
+        """``vmap(step)`` with the reset computed only in steps where some env's episode
+        ended: a reset is a physics init (forward kinematics, contacts), up to a fifth of
+        a HalfCheetah step, and vmapped ``step`` computes it at every step for every env.
+        Under an outer ``vmap`` (seeds vmapped) the cond becomes a select: no gain, no loss."""
+        physics, t, terminated, truncated = jax.vmap(self._advance)(state, action)
+        done = terminated | truncated
+        stepped = (physics.obs, BraxEnvState(physics, t))
+        obs, next_state = jax.lax.cond(
+            jnp.any(done), lambda: _reset_where(done, jax.vmap(self.reset)(keys), stepped), lambda: stepped)
+        return obs, next_state, physics.reward, terminated, truncated, {"final_observation": physics.obs}
+
+    def _advance(self, state: BraxEnvState, action: jax.Array):
         physics = self.env.step(state.physics, action)
         t = state.t + 1
-        terminated = physics.done > 0.5
-        truncated = t >= self.max_steps
-        done = terminated | truncated
-        reset_obs, reset_state = self.reset(key)
-        next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, BraxEnvState(physics, t))
-        return (jnp.where(done, reset_obs, physics.obs), next_state, physics.reward, terminated, truncated,
-                {"final_observation": physics.obs})
+        return physics, t, physics.done > 0.5, t >= self.max_steps
 
     def observation_space(self, params=None):
         from gymnax.environments import spaces
@@ -68,6 +79,12 @@ class BraxEnv:
 
     def describe(self) -> dict[str, Any]:
         return {"env_id": self.env_id, "library": "brax", "version": version("brax"), "backend": self.backend}
+
+
+def _reset_where(done: jax.Array, reset: tuple, stepped: tuple) -> tuple:
+    """``reset`` where ``done`` (``[N]`` or a scalar), else ``stepped``, leaf by leaf."""
+    return jax.tree.map(lambda r, s: jnp.where(done.reshape(done.shape + (1,) * (jnp.ndim(s) - done.ndim)), r, s),
+                        reset, stepped)
 
 
 def make_brax_env(params: BraxEnvParams, registry=None) -> BraxEnv:

@@ -13,6 +13,7 @@ from typing import Any, NamedTuple, Protocol
 import jax
 import jax.numpy as jnp
 
+from powerkit.envs.base import batch_step
 from powerkit.envs.spaces import ActionSpec, ObsScale
 
 
@@ -85,7 +86,7 @@ class GymnaxBatchEnv:
 
     def step(self, key, state, action, params=None):
         keys = jax.random.split(key, self.num_envs)
-        obs, state, reward, terminated, truncated, info = jax.vmap(self.real_env.step)(keys, state, action)
+        obs, state, reward, terminated, truncated, info = batch_step(self.real_env)(keys, state, action)
         # A time limit that coincides with a termination is a termination (nothing to bootstrap).
         return BatchStep(obs, state, reward, terminated | truncated, jnp.zeros(self.num_envs, jnp.int32),
                          truncated & ~terminated, info["final_observation"])
