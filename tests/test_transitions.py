@@ -88,6 +88,37 @@ def test_file_dataset_whose_actions_do_not_fit_the_env_is_refused(tmp_path, acti
     assert len(load_dataset(FileDatasetParams(path=str(ok)), ctx)) == 10
 
 
+def hopper_like(obs_width=11, action=None, n=10):
+    rng = np.random.default_rng(0)
+    return Transitions.from_arrays(
+        obs=rng.normal(size=(n, obs_width)).astype(np.float32),
+        action=rng.uniform(-1, 1, (n, 3)).astype(np.float32) if action is None else action,
+        reward=np.ones(n, np.float32), next_obs=rng.normal(size=(n, obs_width)).astype(np.float32),
+        terminated=rng.random(n) < 0.1, start_obs=rng.normal(size=(3, obs_width)).astype(np.float32),
+        env_id="hopper", source="test")
+
+
+@pytest.mark.parametrize("data, message", [
+    (lambda: hopper_like(obs_width=17), r"observations of shape \[17\], hopper has \[11\]"),
+    (lambda: hopper_like(action=np.zeros((10, 6), np.float32)),
+     r"actions are float32 \[10, 6\], but the env's are continuous: floats \[N, 3\]"),
+])
+def test_continuous_file_dataset_of_the_wrong_width_is_refused_naming_both_shapes(tmp_path, data, message):
+    """A Brax dataset file written for another env (HalfCheetah's 17-wide observations or
+    6-wide actions for Hopper's 11 and 3) is refused, naming the file's shape and the env's."""
+    from types import SimpleNamespace
+
+    from powerkit.data.files import load_dataset
+    from powerkit.data.params import FileDatasetParams
+    from powerkit.envs.spaces import ActionSpec
+
+    ctx = SimpleNamespace(env=SimpleNamespace(env_id="hopper", obs_shape=(11,), action_spec=ActionSpec(
+        discrete=False, size=3, low=(-1.0,) * 3, high=(1.0,) * 3)))
+    with pytest.raises(PowerkitError, match=message):
+        load_dataset(FileDatasetParams(path=str(data().save(tmp_path / "d.npz"))), ctx)
+    assert len(load_dataset(FileDatasetParams(path=str(hopper_like().save(tmp_path / "ok.npz"))), ctx)) == 10
+
+
 def test_file_dataset_with_nan_rows_is_refused(tmp_path):
     import dataclasses
 
