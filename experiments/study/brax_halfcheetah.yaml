@@ -6,8 +6,9 @@
 # Dataset, world models and agent settings are experiments/halfcheetah.yaml's (a run of that
 # manifest with the same --cache leaves this study its dataset and 100% ensemble); its header
 # says what was measured. 3 agent seeds per cell, 20 real episodes each. Not run yet
-# (2026-12-17): scaled from stage times measured with the cores shared, the two Brax
-# studies take 6-11 hours together; time one cell alone before running them.
+# (2026-12-17); Hopper's cells took 415-612 s of agent and 34-49 s of evaluation each
+# (docs/results.md), and HalfCheetah's physics is 2.3-3.4x slower than Hopper's (64 envs), so its dataset,
+# evaluation and online cell will take longer than Hopper's.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report

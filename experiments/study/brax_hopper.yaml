@@ -5,9 +5,11 @@
 # (the report's reference row and line; it must reach the median behaviour checkpoint).
 # Dataset, world models and agent settings are experiments/hopper.yaml's (a run of that
 # manifest with the same --cache leaves this study its dataset and 100% ensemble); its header
-# says what was measured. 3 agent seeds per cell, 20 real episodes each. Not run yet
-# (2026-12-17): scaled from stage times measured with the cores shared, the two Brax
-# studies take 6-11 hours together; time one cell alone before running them.
+# says what was measured. 3 agent seeds per cell, 20 real episodes each. Measured
+# 2026-12-17 (docs/results.md): the 8 cells at 1% and 5% ran (agent 415-612 s, evaluation
+# 34-49 s per cell from a warm compile cache; dataset 800 s, ensembles 220 s and ~600 s);
+# dr at 100% and the online cell had not run when the session ended. Rerunning the
+# command resumes: finished cells are skipped, the dataset and ensembles come from the cache.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
