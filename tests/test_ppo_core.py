@@ -421,3 +421,89 @@ def test_annealed_lr_is_positive_through_the_last_step_and_counts_every_step(mon
     captured.clear()
     make_ppo(cfg.model_copy(update={"anneal_lr": False}), env, FeedForwardActorCritic(DISCRETE, 8))
     assert captured == [cfg.lr]  # without annealing: the constant rate
+
+
+# ---------------------------------------------------------------------------------------
+# The GRU: nn.GRUCell's parameters and math, with its matmuls joined
+
+
+def test_scanned_gru_is_flax_grucell_scanned():
+    """Our ScannedGRU (gates joined into one input and one recurrent matmul) has the same
+    parameter tree and initial values as ``nn.GRUCell`` under ``nn.scan`` for the same key,
+    and the same outputs and gradients, resets included."""
+    import functools
+
+    import flax.linen as nn
+
+    from powerkit.agents.ppo.networks import ScannedGRU
+
+    class FlaxScannedGRU(nn.Module):
+        hidden_size: int
+
+        @functools.partial(nn.scan, variable_broadcast="params", in_axes=0, out_axes=0,
+                           split_rngs={"params": False})
+        @nn.compact
+        def __call__(self, carry, inputs):
+            x, resets = inputs
+            carry = jnp.where(resets[:, None], jnp.zeros_like(carry), carry)
+            return nn.GRUCell(features=self.hidden_size)(carry, x)
+
+    T, B, D, H = 12, 3, 5, 8
+    x = jax.random.normal(jax.random.PRNGKey(1), (T, B, D))
+    resets = jnp.zeros((T, B), bool).at[4, 0].set(True).at[7, 2].set(True)
+    h0 = jax.random.normal(jax.random.PRNGKey(2), (B, H))
+    ours, flax_gru = ScannedGRU(H), FlaxScannedGRU(H)
+    params = ours.init(jax.random.PRNGKey(0), h0, (x, resets))
+    flax_params = flax_gru.init(jax.random.PRNGKey(0), h0, (x, resets))
+    assert jax.tree.structure(params) == jax.tree.structure(flax_params)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(flax_params)):
+        np.testing.assert_array_equal(a, b)
+    # Random (not initial) weights, so every gate and bias matters.
+    leaves, tree = jax.tree.flatten(params)
+    params = jax.tree.unflatten(tree, [jax.random.normal(jax.random.PRNGKey(10 + i), l.shape)
+                                       for i, l in enumerate(leaves)])
+
+    def loss(module, p):
+        h, y = module.apply(p, h0, (x, resets))
+        return jnp.sum(y ** 2) + jnp.sum(jnp.sin(h))
+
+    (h, y), (h_ref, y_ref) = ours.apply(params, h0, (x, resets)), flax_gru.apply(params, h0, (x, resets))
+    np.testing.assert_allclose(y, y_ref, atol=1e-5)
+    np.testing.assert_allclose(h, h_ref, atol=1e-5)
+    grads, ref = jax.grad(lambda p: loss(ours, p))(params), jax.grad(lambda p: loss(flax_gru, p))(params)
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_gru_scan_backward_equals_autodiff_and_vmaps():
+    """The hand-written backward pass of the GRU recurrence gives autodiff's gradients for
+    every input (resets zero the carry and its gradient), one seed or vmapped over seeds."""
+    from powerkit.agents.ppo.gru import gru_scan, gru_scan_reference
+
+    T, B, H = 9, 4, 6
+    keys = jax.random.split(jax.random.PRNGKey(3), 5)
+    x_gates = jax.random.normal(keys[0], (T, B, 3 * H))
+    h0 = jax.random.normal(keys[1], (B, H))
+    resets = jnp.zeros((T, B), bool).at[0, 1].set(True).at[5, 3].set(True).at[5, 0].set(True)
+    w_hidden = jax.random.normal(keys[2], (H, 3 * H)) / np.sqrt(H)
+    b_hn = jax.random.normal(keys[3], (H,))
+    weights = jax.random.normal(keys[4], (T, B, H))
+
+    def loss(scan):
+        def value(x_gates, h0, w_hidden, b_hn):
+            h_last, hs = scan(x_gates, h0, resets, w_hidden, b_hn)
+            return jnp.sum(weights * hs) + jnp.sum(jnp.cos(h_last))
+        return jax.value_and_grad(value, argnums=(0, 1, 2, 3))
+
+    (v, grads), (v_ref, ref) = loss(gru_scan)(x_gates, h0, w_hidden, b_hn), loss(gru_scan_reference)(
+        x_gates, h0, w_hidden, b_hn)
+    np.testing.assert_allclose(v, v_ref, rtol=1e-6)
+    for g, g_ref in zip(grads, ref):
+        np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(grads[1][1]).max()) == 0.0  # env 1's carry is reset at step 0
+
+    seeds = jnp.stack([w_hidden, 0.5 * w_hidden])
+    vmapped = jax.vmap(lambda w: loss(gru_scan)(x_gates, h0, w, b_hn)[1][2])(seeds)
+    for s in range(2):
+        np.testing.assert_allclose(vmapped[s], loss(gru_scan_reference)(x_gates, h0, seeds[s], b_hn)[1][2],
+                                   rtol=1e-5, atol=1e-5)

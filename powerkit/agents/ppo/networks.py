@@ -6,14 +6,15 @@ implementation drives either network on either kind of env."""
 
 from __future__ import annotations
 
-import functools
+from typing import Callable
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax.linen.initializers import constant, orthogonal
+from flax.linen.initializers import constant, lecun_normal, orthogonal, zeros_init
 
+from powerkit.agents.ppo.gru import gru_scan
 from powerkit.envs.spaces import ActionSpec, ObsScale
 
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu}
@@ -23,20 +24,55 @@ def _dense(features: int, scale: float = np.sqrt(2)) -> nn.Dense:
     return nn.Dense(features, kernel_init=orthogonal(scale), bias_init=constant(0.0))
 
 
+class _Weight(nn.Module):
+    """One gate's kernel (and bias), declared exactly as ``nn.Dense`` declares them."""
+
+    features: int
+    use_bias: bool
+    kernel_init: Callable
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        kernel = self.param("kernel", self.kernel_init, (in_features, self.features))
+        bias = self.param("bias", zeros_init(), (self.features,)) if self.use_bias else None
+        return kernel, bias
+
+
+class _GRUWeights(nn.Module):
+    """The six gate weights of ``nn.GRUCell`` under its names and initializers (so a
+    parameter tree, its initial values from a key, and saved agents are the same), joined
+    into one input and one recurrent matrix."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        size = self.features
+        inputs = [_Weight(size, True, lecun_normal(), name=n)(in_features) for n in ("ir", "iz", "in")]
+        hidden = [_Weight(size, n == "hn", orthogonal(), name=n)(size) for n in ("hr", "hz", "hn")]
+        w_in = jnp.concatenate([k for k, _ in inputs], axis=1)
+        b_in = jnp.concatenate([b for _, b in inputs])
+        w_hidden = jnp.concatenate([k for k, _ in hidden], axis=1)
+        return w_in, b_in, w_hidden, hidden[2][1]
+
+
 class ScannedGRU(nn.Module):
-    """A GRU scanned over time whose carry is reset to zeros where ``resets`` is set."""
+    """``nn.GRUCell``'s GRU (the same parameters and math) scanned over time, its carry reset
+    to zeros where ``resets`` is set.
+
+    The input side of every gate is one matmul over all time steps before the scan; the
+    recurrence runs one ``[B, H] x [H, 3H]`` matmul per step instead of three (six with the
+    inputs) and has a hand-written backward pass (``gru.gru_scan``): on XLA:CPU a step of a
+    small GRU costs per operation, not per flop (docs/performance.md).
+    """
 
     hidden_size: int
 
-    @functools.partial(
-        nn.scan, variable_broadcast="params", in_axes=0, out_axes=0, split_rngs={"params": False}
-    )
     @nn.compact
     def __call__(self, carry, inputs):
-        x, resets = inputs
-        carry = jnp.where(resets[:, None], jnp.zeros_like(carry), carry)
-        carry, y = nn.GRUCell(features=self.hidden_size)(carry, x)
-        return carry, y
+        x, resets = inputs  # [T, B, D], [T, B]
+        w_in, b_in, w_hidden, b_hn = _GRUWeights(self.hidden_size, name="GRUCell_0")(x.shape[-1])
+        return gru_scan(x @ w_in + b_in, carry, resets, w_hidden, b_hn)
 
 
 def _policy(module: nn.Module, action: ActionSpec, x: jax.Array):
