@@ -93,6 +93,22 @@ def train_timed(cfg: PPOParams, real_env, updates_per_chunk: int, num_chunks: in
             "sps": chunk_steps / statistics.median(times), "curve": curve}
 
 
+def mean_run(runs: list[dict], chunk_steps: int) -> dict:
+    """One seed's run as it is; several: chunk times pooled (median), curves averaged per chunk
+    with each seed's return kept."""
+    if len(runs) == 1:
+        return runs[0]
+    times = [t for r in runs for t in r["chunk_times_s"]]
+    curve = []
+    for points in zip(*(r["curve"] for r in runs)):
+        returns = [p["episode_return_mean"] for p in points]
+        curve.append({"env_steps": points[0]["env_steps"], "episode_return_mean": float(np.mean(returns)),
+                      "episode_return_per_seed": returns, "episodes": float(np.mean([p["episodes"] for p in points])),
+                      "loss_total": float(np.mean([p["loss_total"] for p in points]))})
+    return {"warmup_s": runs[0]["warmup_s"], "chunk_times_s": times, "chunk_s": statistics.median(times),
+            "sps": chunk_steps / statistics.median(times), "curve": curve, "seeds": len(runs)}
+
+
 def time_chunks(cfg: PPOParams, real_env, updates_per_chunk: int, repeats: int, seed: int) -> float:
     """Median seconds of one chunk (after a warm-up call), always from the same state."""
     init, chunk = build_chunk(cfg, real_env, updates_per_chunk)
@@ -114,6 +130,10 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, default=None, help="about this many chunks (default 10; quick 4)")
     ap.add_argument("--repeats", type=int, default=None, help="timed repeats of the update_epochs=1 config (default 3; quick 2)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="train each setting from this many seeds (seed, seed+1, ...): the curve is their mean and "
+                         "env-steps/s the median over every seed's chunks (default 1)")
+    ap.add_argument("--settings", default="ab", help="which settings to run: a, b or ab (default ab)")
     args = ap.parse_args()
 
     steps = args.steps or (20_000 if args.quick else 500_000)
@@ -125,6 +145,9 @@ def main() -> None:
         "a": ("PureJaxRL ppo_rnn", PPOParams(**PUREJAXRL_PPO_RNN)),
         "b": ("RecurrentPPOParams()", RecurrentPPOParams()),
     }
+    unknown = set(args.settings) - set(settings)
+    if unknown or not args.settings:
+        ap.error(f"--settings takes letters from {sorted(settings)}, got {args.settings!r}")
     # Chunks of the same env-step count for both settings: a multiple of both update sizes.
     spu = {k: c.num_envs * c.num_steps for k, (_, c) in settings.items()}
     unit = math.lcm(*spu.values())
@@ -133,7 +156,7 @@ def main() -> None:
     num_chunks = max(1, round(steps / chunk_steps))
     total = num_chunks * chunk_steps
     # total_timesteps sets the lr annealing horizon: make it the run's actual length.
-    settings = {k: (n, with_fields(c, total_timesteps=total)) for k, (n, c) in settings.items()}
+    settings = {k: (n, with_fields(c, total_timesteps=total)) for k, (n, c) in settings.items() if k in args.settings}
 
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; env {real_env.env_id}; "
           f"{total} env steps per setting (asked {steps}) in {num_chunks} chunks of {chunk_steps}")
@@ -146,7 +169,8 @@ def main() -> None:
     for k, (name, cfg) in settings.items():
         upc = chunk_steps // spu[k]
         print(f"({k}) training ...", flush=True)
-        run = train_timed(cfg, real_env, upc, num_chunks, args.seed)
+        runs = [train_timed(cfg, real_env, upc, num_chunks, args.seed + i) for i in range(args.seeds)]
+        run = mean_run(runs, chunk_steps)
         print(f"({k}) timing update_epochs=1 ...", flush=True)
         t_e = run["chunk_s"]
         t_1 = time_chunks(with_fields(cfg, update_epochs=1), real_env, upc, repeats, args.seed)
@@ -163,9 +187,9 @@ def main() -> None:
         }
         print(f"({k}) {run['sps']:.0f} env-steps/s", flush=True)
 
-    a, b = out["a"], out["b"]
+    seeds_note = f", {args.seeds} seeds" if args.seeds > 1 else ""
     print_table(
-        f"Recurrent PPO on real {real_env.env_id}: throughput (median of {num_chunks} chunks of {chunk_steps} env steps)",
+        f"Recurrent PPO on real {real_env.env_id}: throughput (median of {num_chunks} chunks of {chunk_steps} env steps{seeds_note})",
         ["setting", "env-steps/s", "s/chunk", "warm-up chunk s", "env-steps/s (1 epoch)",
          "update share (est.)", "rollout+GAE share (est.)"],
         [[f"({k}) {r['name']}", f"{r['env_steps_per_s']:.0f}", f"{r['chunk_s']:.2f}", f"{r['warmup_chunk_s']:.2f}",
@@ -178,26 +202,30 @@ def main() -> None:
         if not 0.0 <= r["update_share_est"] <= 1.0:
             print(f"  ({k}): the estimate is outside [0, 1] (t(E) > E*t(1) or t(E) < t(1)): timing noise or a "
                   "non-linear cost swamps the rollout's share; use longer chunks / a quiet machine")
-    print_table(
-        "Episode return per chunk (return sum / episodes)",
-        ["env steps", "(a) return", "(a) episodes", "(b) return", "(b) episodes"],
-        [[str(ca["env_steps"]), f"{ca['episode_return_mean']:.1f}", f"{ca['episodes']:.0f}",
-          f"{cb['episode_return_mean']:.1f}", f"{cb['episodes']:.0f}"] for ca, cb in zip(a["curve"], b["curve"])],
-    )
-    ratio_ab = b["env_steps_per_s"] / a["env_steps_per_s"]
-    ratio_ref = b["env_steps_per_s"] / PUREJAXRL_REFERENCE_SPS
-    print(f"(b)/(a) env-steps/s: {ratio_ab:.2f}x; (b) / PureJaxRL's own script ({PUREJAXRL_REFERENCE_SPS:.0f}/s): "
-          f"{ratio_ref:.2f}x; (a) / reference: {a['env_steps_per_s'] / PUREJAXRL_REFERENCE_SPS:.2f}x")
-
+    columns = ["env steps"]
+    for k in out:
+        columns += [f"({k}) return" + (f" (mean of {args.seeds} seeds)" if args.seeds > 1 else ""), f"({k}) episodes"]
+    rows = []
+    for points in zip(*(r["curve"] for r in out.values())):
+        row = [str(points[0]["env_steps"])]
+        for p in points:
+            row += [f"{p['episode_return_mean']:.1f}", f"{p['episodes']:.0f}"]
+        rows.append(row)
+    print_table("Episode return per chunk (return sum / episodes)", columns, rows)
     summary = {
         "benchmark": "ppo_throughput", "quick": args.quick, "platform": jax.devices()[0].platform,
         "env": real_env.env_id, "total_env_steps": total, "chunk_env_steps": chunk_steps, "chunks": num_chunks,
-        "purejaxrl_reference_sps": PUREJAXRL_REFERENCE_SPS,
-        "a_env_steps_per_s": a["env_steps_per_s"], "b_env_steps_per_s": b["env_steps_per_s"],
-        "b_over_a": ratio_ab, "b_over_reference": ratio_ref,
-        "a_over_reference": a["env_steps_per_s"] / PUREJAXRL_REFERENCE_SPS,
-        "settings": out,
+        "seeds": args.seeds, "purejaxrl_reference_sps": PUREJAXRL_REFERENCE_SPS, "settings": out,
     }
+    for k, r in out.items():
+        summary[f"{k}_env_steps_per_s"] = r["env_steps_per_s"]
+        summary[f"{k}_over_reference"] = r["env_steps_per_s"] / PUREJAXRL_REFERENCE_SPS
+    if {"a", "b"} <= out.keys():
+        summary["b_over_a"] = out["b"]["env_steps_per_s"] / out["a"]["env_steps_per_s"]
+    print(", ".join(f"({k}) / PureJaxRL's script as last measured ({PUREJAXRL_REFERENCE_SPS:.0f}/s): "
+                    f"{summary[f'{k}_over_reference']:.2f}x" for k in out)
+          + (f"; (b)/(a): {summary['b_over_a']:.2f}x" if "b_over_a" in summary else "")
+          + " (the goal's ratio is against the anchor run in the same sitting)")
     emit_summary(finite_or_none(summary), args.json)
 
 
