@@ -42,7 +42,9 @@ from powerkit.envs.params import GymnaxEnvParams
 
 from common import emit_summary, print_table
 
-PUREJAXRL_REFERENCE_SPS = 3100.0  # PureJaxRL's own ppo_rnn script, measured on this CPU
+# PureJaxRL's own ppo_rnn script on this CPU, last measured 2026-12-17 (5,016 and 4,652 env-steps/s back to
+# back with this benchmark); this VM's speed drifts, so the goal's ratio is against a run in the same sitting.
+PUREJAXRL_REFERENCE_SPS = 4834.0
 
 # purejaxrl/ppo_rnn.py's __main__ config; its ActorCriticRNN uses relu (ours defaults to tanh).
 # The remaining PPOParams defaults (gamma, GAE lambda, clip, coefs, grad norm, anneal) equal its config.
