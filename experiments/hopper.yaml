@@ -12,11 +12,13 @@
 # budget the agent gets here. Table 7's Hopper agent (512 envs, 5e7 steps) is in
 # experiments/gpu/brax_hopper.yaml.
 #
-# Measured 2026-12-17 (seed 0, other runs sharing the cores for the first two stages):
-# real-env return 381.9 +- 20.4 greedy over 20 episodes (398.6 sampled; random 15.8), the
-# online GRU PPO 645.9 on 1M real steps; behaviour checkpoints 16 -> 447 (median 382).
-# Stage seconds: dataset 1,815, world models 1,183 (patience stopped all 5), agent 225,
-# evaluate 122 -- about 55 minutes with that sharing (not yet timed alone).
+# Measured 2026-12-17: this manifest at 3 seeds is the Brax study's `dr` at 100% cell
+# (experiments/study/brax_hopper.yaml; docs/results.md): real-env IQM 626.2 [424.0, 811.8]
+# greedy over 20 episodes x 3 seeds (random 15.8), the same GRU PPO online on 1M real steps
+# 620.7 [463.1, 933.7] (POWER 1.01x of it from random); behaviour checkpoints 16 -> 447
+# (median 382). Stage seconds alone on the cores: dataset 800, world models 1,012 (patience
+# stopped all 5), agent 493 for 3 seeds (with the GRU before its rewrite on 2026-12-17,
+# docs/performance.md), evaluate 146 -- about 35 minutes with this manifest's one seed.
 name: hopper
 seed: 0
 

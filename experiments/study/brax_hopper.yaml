@@ -6,10 +6,10 @@
 # Dataset, world models and agent settings are experiments/hopper.yaml's (a run of that
 # manifest with the same --cache leaves this study its dataset and 100% ensemble); its header
 # says what was measured. 3 agent seeds per cell, 20 real episodes each. Measured
-# 2026-12-17 (docs/results.md): the 8 cells at 1% and 5% and dr at 100% ran (agent 415-612 s,
-# evaluation 34-49 s per cell from a warm compile cache; dataset 800 s, ensembles 220 s,
-# ~600 s and 1,012 s; dr at 100%: IQM 626.2); the online cell (~50 minutes) had not finished
-# when the session ended. Rerunning the command resumes: finished cells are skipped, the
+# 2026-12-17 (docs/results.md), all 10 cells: dataset 800 s, ensembles 220 s, ~600 s and
+# 1,012 s, agents 415-612 s per cell, evaluation 34-49 s per cell from a warm compile
+# cache, the online cell ~875 s; ~2.5 h of stages. dr at 100%: IQM 626.2, online 620.7
+# (1.01x from random). Rerunning the command resumes: finished cells are skipped, the
 # dataset and ensembles come from the cache.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
