@@ -5,10 +5,11 @@
 # (the report's reference row and line; it must reach the median behaviour checkpoint).
 # Dataset, world models and agent settings are experiments/halfcheetah.yaml's (a run of that
 # manifest with the same --cache leaves this study its dataset and 100% ensemble); its header
-# says what was measured. 3 agent seeds per cell, 20 real episodes each. Not run yet
-# (2026-12-17); Hopper's cells took 415-612 s of agent and 34-49 s of evaluation each
-# (docs/results.md), and HalfCheetah's physics is 2.3-3.4x slower than Hopper's (64 envs), so its dataset,
-# evaluation and online cell will take longer than Hopper's.
+# says what was measured. 3 agent seeds per cell, 20 real episodes each. Measured
+# 2026-12-17/18 (docs/results.md), the 8 cells at 1% and 5%: every one but wm at 1% below
+# the random policy (-351): the agents exploit models whose errors are 8-23x the paper's
+# Table 3 rows; agent 255-367 s per cell (rewritten GRU), evaluation 76-182 s, ensembles
+# 150 s (1%) and 241 s (5%), dataset 2,173 s of wall time (669 s of it paused).
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
