@@ -15,8 +15,11 @@
 # 10 checkpoints -405 -> -206 -> -246 -> -36 -> 169 -> 372 -> 525 -> 615 -> 735 -> 765
 # (median 271); the online GRU PPO reached 1,713 greedy on 1M real steps. The stage took
 # 3,858 s with three other runs on the cores and before curation stopped collecting
-# HalfCheetah's episodes twice; its time alone is not measured. World models, agent and
-# evaluation of this manifest have not run yet.
+# HalfCheetah's episodes twice. This manifest at 3 seeds is the Brax study's dr-at-100% cell
+# (2026-12-18, docs/results.md): real-env IQM -190.8 [-610.4, 414.1] (random -351.3), far
+# below the median behaviour checkpoint: the 3 x 200 models underfit HalfCheetah (½·MSE
+# train 5.1e-2; the paper's HalfCheetah model is 10 x 256). Stages: world models 933 s,
+# agent 277 s (3 seeds), evaluate 151 s.
 name: halfcheetah
 seed: 0
 
