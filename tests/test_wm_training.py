@@ -40,10 +40,26 @@ def test_stopping_rule_by_hand():
     assert rule.summary(70) == {"steps": [70, 60], "best_step": [70, 40], "stop_reason": ["cap", "patience"]}
 
 
+def test_stopping_needs_both_patience_steps_and_measurements():
+    """Patience shorter than one measurement interval (a large split measured once an epoch)
+    still waits ``patience_measurements`` stale measurements: one noisy epoch does not stop it."""
+    rule = wm_train.StoppingRule(1, patience=5, min_improvement=0.0, patience_measurements=3)
+    rule.observe(100, np.array([1.0]))
+    for step in (200, 300):  # 100+ steps past the best, but only 1 and 2 stale measurements
+        rule.observe(step, np.array([1.5]))
+        assert not rule.all_stopped
+    rule.observe(400, np.array([0.5]))  # an improvement resets the count
+    rule.observe(500, np.array([0.6]))
+    rule.observe(600, np.array([0.6]))
+    assert not rule.all_stopped
+    rule.observe(700, np.array([0.6]))
+    assert list(rule.stopped_at) == [700] and list(rule.best_step) == [400]
+
+
 def test_members_stop_by_patience_when_the_validation_loss_stalls(small_cartpole_split):
     """A stalled validation loss stops every member by patience, keeping its first measurement."""
-    # A learning rate too small to move the loss: every member stops `patience` steps (three epochs
-    # here) after its first measurement, keeping that measurement's params.
+    # A learning rate too small to move the loss: with patience below one epoch, every member stops
+    # `patience_measurements` measurements (three epochs here) after its first one, keeping its params.
     from powerkit.envs.spaces import ActionSpec
     from powerkit.worldmodels.mlp import MLPMember
 
@@ -51,7 +67,7 @@ def test_members_stop_by_patience_when_the_validation_loss_stalls(small_cartpole
     member = MLPMember((4,), ActionSpec(discrete=True, size=2), (16,))
     epoch = len(train) // 256
     cfg = MLPWorldModelParams(hidden_sizes=[16], batch_size=256, lr=1e-9, max_steps=100_000, eval_every=1,
-                              patience=3 * epoch)
+                              patience=epoch // 2, patience_measurements=3)
     init_keys, data_keys = wm_train.member_keys_for(jax.random.PRNGKey(0), 2)
     _, history, summary = wm_train.train_members(member, cfg, train, val, train.batch(np.arange(len(train))),
                                                  init_keys, data_keys)

@@ -15,8 +15,8 @@ class EnsembleTrainingParams(Params):
 
     Each member trains until its validation loss stops improving (Algorithm 1, line 6:
     "until convergence"): the loss on the validation split is measured every ``eval_every``
-    steps, and a member stops once ``patience`` steps have passed without a relative
-    improvement of ``min_improvement``; it keeps its best-validation parameters. ``max_steps`` is a cap
+    steps, and a member stops once ``patience`` steps and ``patience_measurements``
+    measurements have passed without a relative improvement of ``min_improvement``; it keeps its best-validation parameters. ``max_steps`` is a cap
     that should not be what stops a member: results.json records, per member, the steps
     taken and whether patience or the cap stopped it.
     """
@@ -32,6 +32,10 @@ class EnsembleTrainingParams(Params):
     patience: int = Field(
         2_500, ge=1, description="Gradient steps without a validation improvement after which a member "
         "stops (at the first measurement that far past its best).")
+    patience_measurements: int = Field(
+        5, ge=1, description="Validation measurements in a row without an improvement that a member also "
+        "needs before patience stops it: on a large split one measurement interval is a whole epoch, "
+        "longer than patience, and steps alone would stop a member at its first noisy measurement.")
     eval_every: int = Field(
         100, ge=1, description="Gradient steps between validation measurements, rounded to whole epochs "
         "of the training split (at least one epoch).")

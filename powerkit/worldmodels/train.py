@@ -262,21 +262,24 @@ def lr_schedule(cfg: EnsembleTrainingParams) -> optax.Schedule:
 class StoppingRule:
     """Per-member early stopping on the validation objective (host-side bookkeeping).
 
-    A member stops at the first measurement ``patience`` or more gradient steps after its
-    best one (an improvement is a relative drop of ``min_improvement``); its kept params are
-    those of its best measurement. ``patience=None`` never stops early (hold-out members
-    train a fixed number of steps)."""
+    A member stops at the first measurement that is both ``patience`` or more gradient steps
+    and ``patience_measurements`` or more measurements after its best one (an improvement is a
+    relative drop of ``min_improvement``); its kept params are those of its best measurement.
+    ``patience=None`` never stops early (hold-out members train a fixed number of steps)."""
 
     members: int
     patience: int | None  # gradient steps
     min_improvement: float
+    patience_measurements: int = 1
     best: np.ndarray = None
     best_step: np.ndarray = None
+    stale_measurements: np.ndarray = None  # measurements since the best one
     stopped_at: np.ndarray = None  # 0: still training
 
     def __post_init__(self):
         m = self.members
         self.best, self.best_step = np.full(m, np.inf), np.zeros(m, np.int64)
+        self.stale_measurements = np.zeros(m, np.int64)
         self.stopped_at = np.zeros(m, np.int64)
 
     def observe(self, step: int, val: np.ndarray) -> np.ndarray:
@@ -285,8 +288,9 @@ class StoppingRule:
         improved = active & (val < self.best * (1 - self.min_improvement))
         self.best = np.where(improved, val, self.best)
         self.best_step = np.where(improved, step, self.best_step)
+        self.stale_measurements = np.where(improved, 0, self.stale_measurements + 1)
         if self.patience is not None:
-            stale = step - self.best_step >= self.patience
+            stale = (step - self.best_step >= self.patience) & (self.stale_measurements >= self.patience_measurements)
             self.stopped_at = np.where(active & stale, step, self.stopped_at)
         return improved
 
@@ -376,7 +380,8 @@ def train_members(
     seg_cfg = cfg if fixed_steps is None else cfg.model_copy(update={"eval_every": max(1, fixed_steps)})
     segment, epochs, steps_per_segment = make_segment(member, tx, seg_cfg, train, host)
     cap = cfg.max_steps if fixed_steps is None else steps_per_segment
-    rule = StoppingRule(len(init_keys), None if fixed_steps is not None else cfg.patience, cfg.min_improvement)
+    rule = StoppingRule(len(init_keys), None if fixed_steps is not None else cfg.patience, cfg.min_improvement,
+                        cfg.patience_measurements)
     kept, history, step, epoch = params, [], 0, 0
     while step < cap and not rule.all_stopped:
         params, opt_state, train_loss = segment(params, opt_state, data_keys, epoch, train)
