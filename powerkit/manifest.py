@@ -102,6 +102,12 @@ class WorldModelStage(StageSpec):
         True, description="Clip predicted observations to the observation space's finite bounds and keep "
         "known (cos, sin) pairs on the unit circle (Acrobot, Pendulum), as the real env does.",
     )
+    data_bounds_margin: float | None = Field(
+        None, ge=0, description="Also clip predicted observations to the box of the training data's "
+        "observations, widened on each side by this fraction of its width; None: off. For unbounded "
+        "spaces (Brax), where one member's error can otherwise carry a rollout to states no real "
+        "episode reaches and rewards of millions.",
+    )
 
 
 class EvaluateStage(StageSpec):

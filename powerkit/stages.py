@@ -253,7 +253,8 @@ class AgentStage(Stage):
             # An agent that steps in the ensemble without asking for a sampler gets DR.
             sampler = sampler if sampler is not None else make_dr(None)
             env = model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=False,
-                            project=self.m.world_model.project_observations)
+                            project=self.m.world_model.project_observations,
+                            data_bounds_margin=self.m.world_model.data_bounds_margin)
             return EnsembleBatchEnv(env, sampler, num_envs, routing=self.m.world_model.ensemble.routing)
         if "real_env" in self.resolved.requires:
             from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
@@ -270,7 +271,8 @@ class AgentStage(Stage):
             monitors.append(RealEnvCurve(ctx.env, self.m.evaluate.curve_episodes, self.m.evaluate.seeds, ctx.key))
         if ensemble is not None and ensemble.holdout_params is not None:
             env = model_env(ctx.env, ensemble, art["dataset"].train, holdout=True,
-                            project=self.m.world_model.project_observations)
+                            project=self.m.world_model.project_observations,
+                            data_bounds_margin=self.m.world_model.data_bounds_margin)
             monitors.append(HoldoutMonitor(env, self.m.agent.early_stopping, ctx.run_dir, ctx.logger, ctx.key))
         return monitors
 
@@ -367,10 +369,12 @@ class EvaluateStage(Stage):
 STAGES: tuple[type[Stage], ...] = (DatasetStage, WorldModelsStage, AgentStage, EvaluateStage)
 
 
-def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True):
+def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
+              data_bounds_margin: float | None = None):
     """A ``WorldModelEnv`` over the ensemble's members (or its hold-out members), starting
     from the dataset's episode starts, ending by the real env's rules, its predictions kept
-    inside the observation space (``project``)."""
+    inside the observation space (``project``) and, with ``data_bounds_margin``, inside
+    the dataset's box widened by that fraction."""
     import jax.numpy as jnp
 
     from powerkit.envs.projection import ObservationProjection
@@ -379,6 +383,8 @@ def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True):
     params = ensemble.holdout_params if holdout else ensemble.params
     space = real_env.observation_space()
     projection = ObservationProjection.for_env(real_env.env_id, space) if project else None
+    if projection is not None and data_bounds_margin is not None:
+        projection = projection.within_data(dataset.frames, data_bounds_margin)
     return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(dataset.start_obs)),
                          real_env.termination_fn, real_env.max_steps, space, real_env.action_space(),
                          projection=projection)

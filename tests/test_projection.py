@@ -175,3 +175,42 @@ def test_observations_of_more_than_one_dimension_are_clipped_per_element():
     assert one.shape == (2, 3) and float(one.max()) == 1.0
     batch = project(jnp.linspace(-1, 2, 24).reshape(4, 2, 3))
     assert batch.shape == (4, 2, 3) and float(batch.min()) == 0.0 and float(batch.max()) == 1.0
+
+
+def test_within_data_clips_unbounded_dims_to_the_widened_data_box(envs):
+    """``within_data``: an unbounded dimension gets the data's box widened by the margin; a
+    space bound tighter than that box stays; (cos, sin) pairs are never clipped."""
+    frames = np.array([[-1.0, -2.0, -0.1, -1.0], [1.0, 2.0, 0.1, 1.0]])  # CartPole: x, x_dot, theta, theta_dot
+    proj = projection(envs, "CartPole-v1").within_data(frames, 0.5)
+    # x: data box [-1, 1] widened by 1 (inside the space's ±4.8); x_dot: unbounded in the space, [-4, 4];
+    # theta: the data box ±0.2 is inside the space's ±0.419 bound.
+    np.testing.assert_allclose(proj.low, [-2.0, -4.0, -0.2, -2.0])
+    np.testing.assert_allclose(proj.high, [2.0, 4.0, 0.2, 2.0])
+    wide = projection(envs, "CartPole-v1").within_data(frames * 10, 0.5)
+    np.testing.assert_allclose(np.asarray(wide.high)[[0, 2]], np.asarray(envs["CartPole-v1"].observation_space().high)[[0, 2]],
+                               rtol=1e-6)
+    acrobot = projection(envs, "Acrobot-v1").within_data(np.zeros((2, 6)), 0.1)
+    assert acrobot.low[:4] == (-np.inf,) * 4 and acrobot.high[4:] == (0.0, 0.0)
+
+
+def test_data_bounds_margin_keeps_a_rollout_in_the_data_box(envs):
+    """A member whose velocities run away: with ``data_bounds_margin`` a rollout stays inside the
+    data's widened box (CartPole's velocities are unbounded, so the space alone lets them go)."""
+    from powerkit.stages import model_env
+
+    real = envs["CartPole-v1"]
+    member = DriftMember(real.obs_shape, real.action_spec)
+    params = {"scale": jnp.ones((1, 4)), "drift": jnp.asarray([[0.0, 0.5, 0.0, 0.5]])}
+    ensemble = SimpleNamespace(member=member, params=params, holdout_params=None)
+    frames = np.array([[0.0, -1.0, 0.0, -1.0], [0.0, 1.0, 0.0, 1.0]], np.float32)
+    dataset = SimpleNamespace(start_obs=np.zeros((1, 4), np.float32), frames=frames)
+
+    def last_obs(env):
+        _, state = env.reset_to_member(jax.random.PRNGKey(0), 0)
+        for key in jax.random.split(jax.random.PRNGKey(1), 20):
+            obs, state, *_ = env.step(key, state, 0)
+        return np.asarray(obs)
+
+    np.testing.assert_allclose(last_obs(model_env(real, ensemble, dataset, holdout=False, data_bounds_margin=0.5)),
+                               [0.0, 2.0, 0.0, 2.0], rtol=1e-6)
+    assert last_obs(model_env(real, ensemble, dataset, holdout=False))[1] > 9.0  # 20 × 0.5 without it

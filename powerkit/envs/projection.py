@@ -6,6 +6,8 @@ position and velocity, Acrobot's velocities) and keep (cos, sin) pairs on the un
 ``ObservationProjection`` clips every dimension to the space's finite bounds and puts each
 known (cos, sin) pair back on the circle, so a rollout in the models never visits a state
 the real env cannot be in. ``world_model.project_observations: false`` turns it off.
+``world_model.data_bounds_margin`` also clips to the training data's box (widened), for
+spaces with no finite bounds (Brax), where nothing else stops a runaway imagined state.
 """
 
 from __future__ import annotations
@@ -46,6 +48,17 @@ class ObservationProjection:
         for pair in pairs:
             low[list(pair)], high[list(pair)] = -np.inf, np.inf
         return cls(shape, tuple(map(float, low)), tuple(map(float, high)), pairs)
+
+    def within_data(self, frames: np.ndarray, margin: float) -> "ObservationProjection":
+        """These bounds intersected with the box of ``frames`` (observations seen in the data,
+        ``[N, *shape]``) widened by ``margin`` × its width on each side."""
+        flat = np.asarray(frames, np.float64).reshape(len(frames), -1)
+        lo, hi = flat.min(0), flat.max(0)
+        widen = margin * (hi - lo)
+        low, high = np.maximum(self.low, lo - widen), np.minimum(self.high, hi + widen)
+        for pair in self.circle_pairs:  # pairs stay projected onto the circle, not clipped
+            low[list(pair)], high[list(pair)] = -np.inf, np.inf
+        return ObservationProjection(self.shape, tuple(map(float, low)), tuple(map(float, high)), self.circle_pairs)
 
     def __call__(self, obs: jax.Array) -> jax.Array:
         batch = obs.shape[: obs.ndim - len(self.shape)]
