@@ -46,7 +46,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print("error: give at least one MANIFEST", file=sys.stderr)
         return 2
     try:
-        plan = plan_runs(manifests, overrides, out=Path(args.out) if args.out else None)
+        plan = plan_runs(manifests, overrides, out=Path(args.out) if args.out else None, only=args.only or ())
     except ManifestError as e:
         by_file = getattr(e, "by_file", None) or [(getattr(e, "path", " ".join(manifests)), e.records)]
         for path, problems in by_file:
@@ -204,6 +204,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", metavar="DIR", help="the run directory; for several runs the folder that "
                      "holds them (default: runs/<name>/<run id>/)")
     run.add_argument("--dry-run", action="store_true", help="print the runs (cells) and their directories; run nothing")
+    run.add_argument("--only", metavar="CELL", action="append",
+                     help="run only this cell of the sweep (its id as --dry-run prints it, e.g. "
+                          "'sampler=dr,ratio=5'); repeat for several")
     run.add_argument("--report", action="store_true", help="write report.md (powerkit report) when done")
     run.add_argument("--cache", metavar="DIR", default="runs/.cache",
                      help="stage cache: datasets and ensembles reused across runs with identical inputs "

@@ -44,8 +44,10 @@ class RunPlan:
             print(f"{i:>4}  {run.manifest}  {run.cell or '-'}  -> {run.run_dir}")
 
 
-def plan_runs(manifests: Sequence[str | Path], overrides: Sequence[str] = (), out: Path | None = None) -> RunPlan:
-    """Validate every cell of every manifest and give each a run directory."""
+def plan_runs(manifests: Sequence[str | Path], overrides: Sequence[str] = (), out: Path | None = None,
+              only: Sequence[str] = ()) -> RunPlan:
+    """Validate every cell of every manifest and give each a run directory; ``only``: keep
+    just the cells with these ids (as ``--dry-run`` prints them), in the manifests' order."""
     cells_by_manifest, failed, warnings = [], [], []
     for path in manifests:
         check = check_manifest(path, overrides)
@@ -80,6 +82,12 @@ def plan_runs(manifests: Sequence[str | Path], overrides: Sequence[str] = (), ou
             else:
                 run_dir = root / cell.resolved.manifest.name / (cell.id or "run")
             runs.append(PlannedRun(path, cell.id, cell.values, cell.resolved, run_dir))
+    if only:
+        unknown = sorted(set(only) - {run.cell for run in runs})
+        if unknown:
+            raise ManifestError([f"--only {c!r}: no such cell; the cells are: "
+                                 + ", ".join(run.cell or "(no sweep)" for run in runs) for c in unknown])
+        runs = [run for run in runs if run.cell in set(only)]
     return RunPlan(root, runs, single, warnings)
 
 

@@ -167,6 +167,18 @@ def test_dry_run_lists_the_cells_and_runs_nothing(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
+def test_only_keeps_the_named_cells_and_refuses_an_unknown_one(tmp_path, capsys):
+    """--only runs a subset of the grid (in the manifest's order); a cell id that is not in it
+    is an error listing the cells."""
+    assert main(["run", str(SWEEP), "--dry-run", "--out", str(tmp_path / "s"),
+                 "--only", CELLS[2], "--only", CELLS[0]]) == 0
+    out = capsys.readouterr().out
+    assert "2 run(s)" in out and out.index(CELLS[0]) < out.index(CELLS[2]) and CELLS[1] not in out
+    assert main(["run", str(SWEEP), "--dry-run", "--only", "sampler=dr,ratio=7"]) == 2
+    err = capsys.readouterr().err
+    assert "--only 'sampler=dr,ratio=7': no such cell" in err and all(c in err for c in CELLS)
+
+
 def test_seeds_with_holdout_early_stopping_is_refused():
     with pytest.raises(ManifestError) as e:
         load_sweep(SWEEP, ["world_model.ensemble.holdout=2"])
