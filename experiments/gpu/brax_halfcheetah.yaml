@@ -33,6 +33,9 @@ world_model:
   plugin: mlp
   ensemble:
     members: 10
+  # Brax spaces are unbounded: keep imagined states in the data's box (+10% each side),
+  # or one member's error runs a rollout off to returns of -10M (measured 2026-12-18).
+  data_bounds_margin: 0.1
   params:
     hidden_sizes: [256, 256, 256, 256]
     max_steps: 500000
