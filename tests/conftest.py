@@ -137,7 +137,8 @@ def patience_run(small_cartpole_split):
     train, val = small_cartpole_split
     member = MLPMember((4,), ActionSpec(discrete=True, size=2), (32, 32))
     cfg = MLPWorldModelParams(hidden_sizes=[32, 32], batch_size=256, lr=5e-2, lr_final_fraction=1.0,
-                              max_steps=600, eval_every=1, patience=2 * (len(train) // 256), min_improvement=0.0)
+                              max_steps=600, eval_every=1, patience=2 * (len(train) // 256), min_improvement=0.0,
+                              patience_measurements=2)
     example = train.batch(np.arange(len(train)))
     init_keys, data_keys = wm_train.member_keys_for(jax.random.PRNGKey(3), 3)
     kept, history, summary = wm_train.train_members(member, cfg, train, val, example, init_keys, data_keys)
