@@ -115,11 +115,22 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
         "val_loss": wm.get("val_mse", wm.get("val_loss", [])),
         "val_half_mse": wm.get("val_half_mse"),  # the paper prototype's ½·MSE (newer results.json)
         "test_loss": wm.get("test_mse"),  # rows the subsample left out (newer results.json, below 100%)
+        "open_loop": wm.get("val_open_loop_error"),  # multi-step error on validation episodes (newer results.json)
         "wm_steps": wm.get("steps"), "wm_stop_reason": wm.get("stop_reason"), "wm_diverged": wm.get("diverged"),
         "curve": agent.get("curve", {}),
         "exploitation_gap": _gap(agent.get("curve", {})),
         "aggregate": ev.get("aggregate"),
     }
+
+
+OPEN_LOOP_REPORTED = 10  # the horizon of the world-model table's open-loop column
+
+
+def _open_loop_at(open_loop: dict | None, horizon: int) -> float | None:
+    """The members' median open-loop error at ``horizon`` steps, if it was measured there."""
+    if not open_loop or horizon not in open_loop.get("horizons", []):
+        return None
+    return float(open_loop["median"][open_loop["horizons"].index(horizon)])
 
 
 def _values_key(values: dict[str, Any]) -> str:
@@ -210,6 +221,7 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
             "stop_reasons": None if e["wm_stop_reason"] is None else
             {r: e["wm_stop_reason"].count(r) for r in dict.fromkeys(e["wm_stop_reason"])},
             "diverged": None if e["wm_diverged"] is None else int(sum(e["wm_diverged"])),
+            "open_loop_10": _open_loop_at(e["open_loop"], OPEN_LOOP_REPORTED),
         })
 
     curves = [{"env": e["env"], "sampler": e["sampler"], "ratio": e["ratio"], "sweep": e["sweep"], "seed": e["seed"],
@@ -443,12 +455,14 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
               "params on the whole split; ½·MSE is the paper prototype's `mean(optax.l2_loss)`. val: the "
               "episodes held out to stop training (so biased low); test: rows of the full dataset the "
               "subsample left out (none at 100%). Steps: the median member's gradient steps; stopped: by "
-              "patience or by the step cap.", "",
+              "patience or by the step cap. Open loop @10: the members' median error of the 10th observation "
+              "predicted from a validation episode's start on its recorded actions, over the observations' "
+              "variance (0 exact, ~2 unrelated; `val_open_loop_error` in results.json has more horizons).", "",
               "| env | % data | " + ("sweep | " if wm_swept else "") + ("draw (seed) | " if wm_drawn else "")
               + "transitions | members | train MSE mean | train MSE median | val MSE mean | val MSE median "
-              "| val ½·MSE mean | test MSE mean | test MSE median | steps | stopped | diverged |",
+              "| val ½·MSE mean | test MSE mean | test MSE median | open loop @10 | steps | stopped | diverged |",
               "|---|---:|" + ("---|" if wm_swept else "") + ("---:|" if wm_drawn else "")
-              + "---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+              + "---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     for w in wms:
         stops = ", ".join(f"{n} {r}" for r, n in (w.get("stop_reasons") or {}).items()) or "–"
         lines.append(f"| {w['env']} | {w['ratio']:g} | " + (f"{sweep_text(w.get('sweep')) or '–'} | " if wm_swept else "")
@@ -457,7 +471,7 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
                      f"{w['train_loss_mean']:.3g} | {w['train_loss_median']:.3g} | "
                      f"{w['val_loss_mean']:.3g} | {w['val_loss_median']:.3g} | {_fmt3(w.get('val_half_mse_mean'))} | "
                      f"{_fmt3(w.get('test_loss_mean'))} | {_fmt3(w.get('test_loss_median'))} | "
-                     f"{_fmt3(w.get('steps_median'), '.0f')} | {stops} | {_fmt3(w.get('diverged'), 'd')} |")
+                     f"{_fmt3(w.get('open_loop_10'))} | {_fmt3(w.get('steps_median'), '.0f')} | {stops} | {_fmt3(w.get('diverged'), 'd')} |")
     lines += ["", "## Exploitation gap", "",
               "In-model return (training episodes) minus real-env return (evaluation episodes after each "
               "chunk), averaged over the second half of training. A single world model (`wm`) is "

@@ -49,6 +49,10 @@ def test_results_json_has_the_documented_shape(tiny_run):
     assert wm["val_mse_median"] == pytest.approx(float(np.median(wm["val_mse"])))
     np.testing.assert_allclose(wm["val_half_mse"], 0.5 * np.asarray(wm["val_mse"]), rtol=1e-6)
     assert len(wm["val_mse_per_dim"]) == 4 and len(wm["val_mse_per_dim"][0]) == 5  # 4 obs dims, reward
+    # Open-loop error on validation episodes: per member and horizon, growing with the horizon.
+    loop = wm["val_open_loop_error"]
+    assert loop["horizons"][0] == 1 and len(loop["per_member"]) == 4 and loop["episodes"] >= 1
+    assert loop["median"][-1] > loop["median"][0] >= 0
     # The tiny manifest's short cap stops its members (recorded as such), each at the cap.
     assert wm["stop_reason"] == ["cap"] * 4 and all(s >= 400 for s in wm["steps"]) and wm["diverged"] == [False] * 4
     assert r["agent"]["env_steps"] > 0

@@ -4,7 +4,11 @@ split by episode, and the reported errors (``split_metrics``) against numpy."""
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -253,3 +257,67 @@ def test_split_of_a_single_episode_is_refused(random_cartpole_data):
     one = data.rows(np.flatnonzero(data.episode_id == data.episode_id[0]))
     with pytest.raises(PowerkitError, match="too few to hold"):
         wm_train.split_dataset(one, 0.1, jax.random.PRNGKey(0))
+
+
+# --- open-loop error ----------------------------------------------------------------------
+
+
+def linear_episodes(episodes: int, length: int, seed: int = 0):
+    """Episodes of x' = 0.9·x + a (2 dims, actions in [-1, 1]), as a file loader hands them over
+    (rows in time order within each episode, each row its own copy of obs and next_obs)."""
+    from powerkit.data.transitions import Transitions
+
+    rng = np.random.default_rng(seed)
+    obs, act, nxt, ep = [], [], [], []
+    for e in range(episodes):
+        x = rng.normal(size=2)
+        for _ in range(length):
+            a = rng.uniform(-1, 1, size=2)
+            obs.append(x), act.append(a), nxt.append(0.9 * x + a), ep.append(e)
+            x = 0.9 * x + a
+    obs, act, nxt = (np.asarray(v, np.float32) for v in (obs, act, nxt))
+    n = len(obs)
+    return Transitions.from_arrays(obs, act, np.zeros(n, np.float32), nxt, np.zeros(n, bool), obs[:1],
+                                   episode_id=np.asarray(ep))
+
+
+@dataclass(frozen=True)
+class LinearMember:
+    """x' = params["a"]·x + action (params stacked over members)."""
+
+    obs_shape: tuple = (2,)
+
+    def apply(self, params, obs, action):
+        return params["a"] * obs + action, jnp.zeros(obs.shape[:-1]), {}
+
+
+def test_open_loop_error_is_zero_for_the_true_dynamics_and_grows_for_a_biased_member():
+    """The true dynamics have no error at any horizon; a member 5% off compounds it step by step;
+    a horizon longer than every episode is dropped (none left: None)."""
+    data = linear_episodes(episodes=6, length=60)
+    params = {"a": jnp.asarray([0.9, 0.95])}  # member 0: exact; member 1: 5% off
+    out = wm_train.open_loop_error(LinearMember(), params, data, horizons=(1, 10, 50), episodes=4)
+    assert out["episodes"] == 4 and out["horizons"] == [1, 10, 50]
+    exact, biased = np.asarray(out["per_member"])
+    np.testing.assert_allclose(exact, 0.0, atol=1e-10)
+    assert 0 < biased[0] < biased[1] < biased[2]
+    assert wm_train.open_loop_error(LinearMember(), params, data, horizons=(61,)) is None
+    assert wm_train.open_loop_error(LinearMember(), params, data, horizons=(1, 61))["horizons"] == [1]
+
+
+def test_episode_windows_follow_time_order_and_skip_broken_chains():
+    """Rows come out in time order per episode even when the dataset's rows are shuffled; an
+    episode whose rows do not chain (a gap in it) is left out."""
+    data = linear_episodes(episodes=3, length=20)
+    perm = np.random.default_rng(1).permutation(len(data))
+    shuffled = dataclasses.replace(data, obs_index=data.obs_index[perm], next_index=data.next_index[perm],
+                                   action=data.action[perm], reward=data.reward[perm],
+                                   terminated=data.terminated[perm], timeout=data.timeout[perm],
+                                   episode_id=data.episode_id[perm])
+    rows = wm_train.episode_windows(shuffled, 20)
+    assert rows.shape == (3, 20)
+    np.testing.assert_array_equal(shuffled.frames[shuffled.next_index[rows[:, :-1]]],
+                                  shuffled.frames[shuffled.obs_index[rows[:, 1:]]])
+    gap = dataclasses.replace(data, episode_id=np.where(np.arange(len(data)) == 5, 1, data.episode_id))
+    # Episode 0 lost its row 5 (a gap), episode 1 gained it before its own first row: only 2 chains.
+    np.testing.assert_array_equal(gap.episode_id[wm_train.episode_windows(gap, 19)[:, 0]], [2])

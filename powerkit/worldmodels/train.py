@@ -434,6 +434,64 @@ def split_metrics(member: WorldModelMember, params: Any, data: Transitions, targ
     return out
 
 
+OPEN_LOOP_HORIZONS = (1, 5, 10, 20, 50)
+
+
+def episode_windows(data: Transitions, length: int) -> np.ndarray:
+    """Rows ``[E, length]``: the first ``length`` steps of every episode of ``data`` that has
+    that many, in time order (rows sorted by their frame within an episode, kept only where
+    each row's next observation is the following row's observation)."""
+    order = np.lexsort((data.obs_index, data.episode_id))
+    _, starts, counts = np.unique(data.episode_id[order], return_index=True, return_counts=True)
+    starts = starts[counts >= length]
+    if len(starts) == 0:
+        return np.zeros((0, length), np.int64)
+    rows = order[starts[:, None] + np.arange(length)]
+    chained = (data.frames[data.next_index[rows[:, :-1]]] == data.frames[data.obs_index[rows[:, 1:]]])
+    return rows[chained.reshape(len(rows), -1).all(1)]
+
+
+def open_loop_error(member: WorldModelMember, params: Any, data: Transitions,
+                    horizons: tuple[int, ...] = OPEN_LOOP_HORIZONS, episodes: int = 32,
+                    seed: int = 0) -> dict[str, Any] | None:
+    """How far a member's predictions carry: from the first observation of up to ``episodes``
+    of ``data``'s episodes (those at least ``max(horizons)`` long, chosen by ``seed``), each
+    member steps open loop on the episode's recorded actions, feeding back its own predictions.
+    Per member and horizon h: the median over episodes of the h-th predicted observation's
+    squared error, per dimension over the observations' variance in ``data``, mean over
+    dimensions (0: exact; about 2: as far off as an unrelated state of the data). Horizons
+    longer than every episode are dropped; None when that leaves none. One-step errors say
+    little about 1000-step rollouts: this does."""
+    longest = int(np.unique(data.episode_id, return_counts=True)[1].max()) if len(data) else 0
+    horizons = tuple(h for h in horizons if h <= longest)
+    rows = episode_windows(data, max(horizons)) if horizons else np.zeros((0, 0), np.int64)
+    if len(rows) == 0:
+        return None
+    length = max(horizons)
+    rows = rows[np.sort(np.random.default_rng(seed).permutation(len(rows))[:episodes])]
+    start = jnp.asarray(data.frames[data.obs_index[rows[:, 0]]], jnp.float32)
+    actions = jnp.asarray(np.swapaxes(data.action[rows], 0, 1))  # [H, E, ...]
+    truth = np.asarray(data.frames[data.next_index[rows]], np.float64)  # [E, H, *obs]
+    var = np.maximum(np.asarray(data.frames, np.float64).reshape(len(data.frames), -1).var(0), 1e-12)
+
+    @jax.jit
+    def rollouts(params):
+        def one(p):
+            def step(obs, action):
+                next_obs, _, _ = member.apply(p, obs, action)
+                return next_obs, next_obs
+            return jax.lax.scan(step, start, actions)[1]  # [H, E, *obs]
+        return jax.vmap(one)(params)
+
+    predicted = np.swapaxes(np.asarray(rollouts(params), np.float64), 1, 2)  # [M, E, H, *obs]
+    sq = ((predicted - truth[None]) ** 2).reshape(*predicted.shape[:3], -1) / var
+    with np.errstate(invalid="ignore", over="ignore"):
+        err = np.where(np.isfinite(sq), sq, np.inf).mean(-1)  # [M, E, H]; a runaway state counts as inf
+    per_member = np.median(err[:, :, [h - 1 for h in horizons]], axis=1)  # [M, len(horizons)]
+    return {"horizons": list(horizons), "episodes": len(rows), "per_member": per_member.tolist(),
+            "median": np.median(per_member, 0).tolist()}
+
+
 def target_variance(data: Transitions, chunk: int = 65536) -> np.ndarray:
     """Per dimension of [next_obs - obs, reward] (reward last): variance over ``data``."""
     n, s, s2 = 0, 0.0, 0.0
@@ -468,6 +526,9 @@ def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ens
     var = target_variance(train_data)
     metrics = {"train": split_metrics(member, stacked, train_data, var),
                "val": split_metrics(member, stacked, val_data, var)}
+    open_loop = open_loop_error(member, stacked, val_data)
+    if open_loop is not None:
+        metrics["val"]["open_loop_error"] = open_loop
     training["diverged"] = flag_diverged(metrics["val"]["normalised_mse"])
     if any(training["diverged"]):
         warnings.warn(f"world_model: members {np.flatnonzero(training['diverged']).tolist()} diverged (validation "
