@@ -467,7 +467,6 @@ def open_loop_error(member: WorldModelMember, params: Any, data: Transitions,
     rows = episode_windows(data, max(horizons)) if horizons else np.zeros((0, 0), np.int64)
     if len(rows) == 0:
         return None
-    length = max(horizons)
     rows = rows[np.sort(np.random.default_rng(seed).permutation(len(rows))[:episodes])]
     start = jnp.asarray(data.frames[data.obs_index[rows[:, 0]]], jnp.float32)
     actions = jnp.asarray(np.swapaxes(data.action[rows], 0, 1))  # [H, E, ...]
