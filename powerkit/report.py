@@ -115,7 +115,9 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
         "val_loss": wm.get("val_mse", wm.get("val_loss", [])),
         "val_half_mse": wm.get("val_half_mse"),  # the paper prototype's ½·MSE (newer results.json)
         "test_loss": wm.get("test_mse"),  # rows the subsample left out (newer results.json, below 100%)
-        "open_loop": wm.get("val_open_loop_error"),  # multi-step error on validation episodes (newer results.json)
+        # Multi-step error (newer results.json): on validation episodes, or below 100% (a subsample
+        # of single rows has none) on the episodes of the rows it left out.
+        "open_loop": wm.get("val_open_loop_error") or wm.get("test_open_loop_error"),
         "wm_steps": wm.get("steps"), "wm_stop_reason": wm.get("stop_reason"), "wm_diverged": wm.get("diverged"),
         "curve": agent.get("curve", {}),
         "exploitation_gap": _gap(agent.get("curve", {})),
@@ -456,8 +458,10 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
               "episodes held out to stop training (so biased low); test: rows of the full dataset the "
               "subsample left out (none at 100%). Steps: the median member's gradient steps; stopped: by "
               "patience or by the step cap. Open loop @10: the members' median error of the 10th observation "
-              "predicted from a validation episode's start on its recorded actions, over the observations' "
-              "variance (0 exact, ~2 unrelated; `val_open_loop_error` in results.json has more horizons).", "",
+              "predicted from an episode's start on its recorded actions, over the observations' variance "
+              "(0 exact, ~2 unrelated): validation episodes, or below 100% (a subsample of single rows has "
+              "none) the left-out rows' episodes; `val_`/`test_open_loop_error` in results.json have more "
+              "horizons.", "",
               "| env | % data | " + ("sweep | " if wm_swept else "") + ("draw (seed) | " if wm_drawn else "")
               + "transitions | members | train MSE mean | train MSE median | val MSE mean | val MSE median "
               "| val ½·MSE mean | test MSE mean | test MSE median | open loop @10 | steps | stopped | diverged |",

@@ -189,6 +189,9 @@ class WorldModelsStage(Stage):
         test_rows = int(getattr(getattr(world_model, "params", None), "test_max_transitions", 0))
         if data.left_out is not None and len(data.left_out) and test_rows:
             ensemble.measure("test", data.left_out.at_most(test_rows))
+            # Below 100% the subsample keeps single rows, so its validation split has no episodes
+            # to step open loop; the rows it left out still hold most of every episode.
+            ensemble.measure_open_loop("test", data.left_out)
         return ensemble
 
     def save(self, run_dir, ensemble):
@@ -254,7 +257,8 @@ class AgentStage(Stage):
             sampler = sampler if sampler is not None else make_dr(None)
             env = model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=False,
                             project=self.m.world_model.project_observations,
-                            data_bounds_margin=self.m.world_model.data_bounds_margin)
+                            data_bounds_margin=self.m.world_model.data_bounds_margin,
+                            start_states=self.m.world_model.start_states)
             return EnsembleBatchEnv(env, sampler, num_envs, routing=self.m.world_model.ensemble.routing)
         if "real_env" in self.resolved.requires:
             from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
@@ -272,7 +276,8 @@ class AgentStage(Stage):
         if ensemble is not None and ensemble.holdout_params is not None:
             env = model_env(ctx.env, ensemble, art["dataset"].train, holdout=True,
                             project=self.m.world_model.project_observations,
-                            data_bounds_margin=self.m.world_model.data_bounds_margin)
+                            data_bounds_margin=self.m.world_model.data_bounds_margin,
+                            start_states=self.m.world_model.start_states)
             monitors.append(HoldoutMonitor(env, self.m.agent.early_stopping, ctx.run_dir, ctx.logger, ctx.key))
         return monitors
 
@@ -370,11 +375,12 @@ STAGES: tuple[type[Stage], ...] = (DatasetStage, WorldModelsStage, AgentStage, E
 
 
 def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
-              data_bounds_margin: float | None = None):
+              data_bounds_margin: float | None = None, start_states: str = "episode_starts"):
     """A ``WorldModelEnv`` over the ensemble's members (or its hold-out members), starting
     from the dataset's episode starts, ending by the real env's rules, its predictions kept
     inside the observation space (``project``) and, with ``data_bounds_margin``, inside
-    the dataset's box widened by that fraction."""
+    the dataset's box widened by that fraction; ``start_states="all"``: episodes start from
+    any observation of the dataset instead of its episode starts."""
     import jax.numpy as jnp
 
     from powerkit.envs.projection import ObservationProjection
@@ -385,7 +391,8 @@ def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
     projection = ObservationProjection.for_env(real_env.env_id, space) if project else None
     if projection is not None and data_bounds_margin is not None:
         projection = projection.within_data(dataset.frames, data_bounds_margin)
-    return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(dataset.start_obs)),
+    starts = dataset.start_obs if start_states == "episode_starts" else dataset.frames[np.unique(dataset.obs_index)]
+    return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(starts)),
                          real_env.termination_fn, real_env.max_steps, space, real_env.action_space(),
                          projection=projection)
 

@@ -147,6 +147,8 @@ def test_another_sampler_reuses_the_cached_dataset_and_ensemble(tiny_run, stage_
     assert wm2["test_transitions"] == d2["full_transitions"] - d2["transitions"] > 0
     assert len(wm2["test_mse"]) == 4 and wm2["test_mse_median"] == pytest.approx(float(np.median(wm2["test_mse"])))
     assert wm2["train_transitions"] + wm2["val_transitions"] == d2["transitions"]
+    # ... and stepped open loop on the left-out rows' episodes (a subsample of rows has few chains).
+    assert wm2["test_open_loop_error"]["horizons"][0] == 1 and len(wm2["test_open_loop_error"]["per_member"]) == 4
     assert not any(k.startswith("test_") for k in base["world_models"])  # 100%: nothing left out
 
 

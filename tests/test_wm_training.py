@@ -306,8 +306,8 @@ def test_open_loop_error_is_zero_for_the_true_dynamics_and_grows_for_a_biased_me
 
 
 def test_episode_windows_follow_time_order_and_skip_broken_chains():
-    """Rows come out in time order per episode even when the dataset's rows are shuffled; an
-    episode whose rows do not chain (a gap in it) is left out."""
+    """Rows come out in time order per episode even when the dataset's rows are shuffled; a
+    window starts after a break in the chain, and an episode with no unbroken window is left out."""
     data = linear_episodes(episodes=3, length=20)
     perm = np.random.default_rng(1).permutation(len(data))
     shuffled = dataclasses.replace(data, obs_index=data.obs_index[perm], next_index=data.next_index[perm],
@@ -319,5 +319,9 @@ def test_episode_windows_follow_time_order_and_skip_broken_chains():
     np.testing.assert_array_equal(shuffled.frames[shuffled.next_index[rows[:, :-1]]],
                                   shuffled.frames[shuffled.obs_index[rows[:, 1:]]])
     gap = dataclasses.replace(data, episode_id=np.where(np.arange(len(data)) == 5, 1, data.episode_id))
-    # Episode 0 lost its row 5 (a gap), episode 1 gained it before its own first row: only 2 chains.
-    np.testing.assert_array_equal(gap.episode_id[wm_train.episode_windows(gap, 19)[:, 0]], [2])
+    # Episode 0 lost its row 5 (no 19 chained rows left); episode 1 gained it before its own first
+    # row, so its window starts at its own first row; episode 2 is whole.
+    rows = wm_train.episode_windows(gap, 19)
+    np.testing.assert_array_equal(gap.episode_id[rows[:, 0]], [1, 2])
+    np.testing.assert_array_equal(rows[:, 0], [20, 40])
+    np.testing.assert_array_equal(wm_train.episode_windows(gap, 5)[0], np.arange(5))  # before the gap

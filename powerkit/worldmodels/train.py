@@ -113,6 +113,13 @@ class TrainedEnsemble:
         var = self.target_var if self.target_var is not None else target_variance(data)
         self.metrics[split] = split_metrics(self.member, self.params, data, var)
 
+    def measure_open_loop(self, split: str, data: Transitions) -> None:
+        """Add ``open_loop_error`` on ``data``'s episodes to ``split``'s metrics (nothing when
+        no episode of ``data`` chains for long enough, e.g. a subsample of single rows)."""
+        open_loop = open_loop_error(self.member, self.params, data)
+        if open_loop is not None:
+            self.metrics.setdefault(split, {})["open_loop_error"] = open_loop
+
 
 def split_dataset(data: Transitions, val_fraction: float, key: jax.Array) -> tuple[Transitions, Transitions]:
     """Validation rows are whole episodes (the paper's held-out sequences): episodes in a
@@ -437,35 +444,46 @@ def split_metrics(member: WorldModelMember, params: Any, data: Transitions, targ
 OPEN_LOOP_HORIZONS = (1, 5, 10, 20, 50)
 
 
-def episode_windows(data: Transitions, length: int) -> np.ndarray:
-    """Rows ``[E, length]``: the first ``length`` steps of every episode of ``data`` that has
-    that many, in time order (rows sorted by their frame within an episode, kept only where
-    each row's next observation is the following row's observation)."""
+def episode_windows(data: Transitions, length: int, chunk: int = 65536) -> np.ndarray:
+    """Rows ``[E, length]``: per episode of ``data``, its first ``length`` rows in a row that
+    chain (each row's next observation is the following row's observation), in time order
+    (rows sorted by their frame within an episode). An episode with no such run is left out,
+    e.g. one a subsample of single rows kept only scattered rows of."""
     order = np.lexsort((data.obs_index, data.episode_id))
-    _, starts, counts = np.unique(data.episode_id[order], return_index=True, return_counts=True)
-    starts = starts[counts >= length]
+    episode = data.episode_id[order]
+    nxt, following = data.next_index[order[:-1]], data.obs_index[order[1:]]
+    same_episode = episode[:-1] == episode[1:]
+    link = same_episode & (nxt == following)
+    for lo in range(0, len(link), chunk):  # frames stored twice (a file's own copies): compare values
+        part = np.flatnonzero(same_episode[lo:lo + chunk] & (nxt[lo:lo + chunk] != following[lo:lo + chunk])) + lo
+        if len(part):
+            link[part] = (data.frames[nxt[part]] == data.frames[following[part]]).reshape(len(part), -1).all(1)
+    breaks = np.concatenate([[0], np.cumsum(~link)])  # breaks[k]: unlinked rows among the first k
+    starts = np.arange(max(len(order) - length + 1, 0))
+    starts = starts[breaks[starts + length - 1] == breaks[starts]]
     if len(starts) == 0:
         return np.zeros((0, length), np.int64)
-    rows = order[starts[:, None] + np.arange(length)]
-    chained = (data.frames[data.next_index[rows[:, :-1]]] == data.frames[data.obs_index[rows[:, 1:]]])
-    return rows[chained.reshape(len(rows), -1).all(1)]
+    _, first = np.unique(episode[starts], return_index=True)
+    return order[starts[first][:, None] + np.arange(length)]
 
 
 def open_loop_error(member: WorldModelMember, params: Any, data: Transitions,
                     horizons: tuple[int, ...] = OPEN_LOOP_HORIZONS, episodes: int = 32,
                     seed: int = 0) -> dict[str, Any] | None:
-    """How far a member's predictions carry: from the first observation of up to ``episodes``
-    of ``data``'s episodes (those at least ``max(horizons)`` long, chosen by ``seed``), each
-    member steps open loop on the episode's recorded actions, feeding back its own predictions.
+    """How far a member's predictions carry: from a real observation of up to ``episodes`` of
+    ``data``'s episodes (the start of each one's first ``max(horizons)`` chained rows,
+    ``episode_windows``; chosen by ``seed``), each member steps open loop on the recorded
+    actions, feeding back its own predictions.
     Per member and horizon h: the median over episodes of the h-th predicted observation's
     squared error, per dimension over the observations' variance in ``data``, mean over
     dimensions (0: exact; about 2: as far off as an unrelated state of the data). Horizons
-    longer than every episode are dropped; None when that leaves none. One-step errors say
-    little about 1000-step rollouts: this does."""
-    longest = int(np.unique(data.episode_id, return_counts=True)[1].max()) if len(data) else 0
-    horizons = tuple(h for h in horizons if h <= longest)
-    rows = episode_windows(data, max(horizons)) if horizons else np.zeros((0, 0), np.int64)
-    if len(rows) == 0:
+    longer than every chained run are dropped; None when that leaves none. One-step errors
+    say little about 1000-step rollouts: this does."""
+    horizons = tuple(sorted(horizons))
+    rows = np.zeros((0, 0), np.int64)
+    while horizons and len(rows := episode_windows(data, horizons[-1])) == 0:
+        horizons = horizons[:-1]
+    if not horizons:
         return None
     rows = rows[np.sort(np.random.default_rng(seed).permutation(len(rows))[:episodes])]
     start = jnp.asarray(data.frames[data.obs_index[rows[:, 0]]], jnp.float32)
@@ -525,14 +543,12 @@ def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ens
     var = target_variance(train_data)
     metrics = {"train": split_metrics(member, stacked, train_data, var),
                "val": split_metrics(member, stacked, val_data, var)}
-    open_loop = open_loop_error(member, stacked, val_data)
-    if open_loop is not None:
-        metrics["val"]["open_loop_error"] = open_loop
     training["diverged"] = flag_diverged(metrics["val"]["normalised_mse"])
     if any(training["diverged"]):
         warnings.warn(f"world_model: members {np.flatnonzero(training['diverged']).tolist()} diverged (validation "
                       f"loss above {DIVERGED_FACTOR:g}x the members' median); results.json flags them", stacklevel=2)
     result = TrainedEnsemble(member, stacked, ensemble.members, history, training, metrics, target_var=var)
+    result.measure_open_loop("val", val_data)
     if ensemble.holdout:
         # As in the paper (§4.3): hold-out members learn from the split the others never saw,
         # so their dynamics are an independent check. They are reference models, tuned on
