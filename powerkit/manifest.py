@@ -102,6 +102,12 @@ class WorldModelStage(StageSpec):
         True, description="Clip predicted observations to the observation space's finite bounds and keep "
         "known (cos, sin) pairs on the unit circle (Acrobot, Pendulum), as the real env does.",
     )
+    start_states: Literal["episode_starts", "all"] = Field(
+        "episode_starts", description="Where imagined episodes start: episode_starts: the dataset's "
+        "episode start states (the real env's reset distribution, as Algorithm 1 rolls out); all: any "
+        "observation of the dataset (HalfCheetah's models are far worse in the first ~30 steps after "
+        "a reset, where the data has few rows, than later in an episode).",
+    )
     data_bounds_margin: float | None = Field(
         None, ge=0, description="Also clip predicted observations to the box of the training data's "
         "observations, widened on each side by this fraction of its width; None: off. For unbounded "

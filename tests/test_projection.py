@@ -214,3 +214,24 @@ def test_data_bounds_margin_keeps_a_rollout_in_the_data_box(envs):
     np.testing.assert_allclose(last_obs(model_env(real, ensemble, dataset, holdout=False, data_bounds_margin=0.5)),
                                [0.0, 2.0, 0.0, 2.0], rtol=1e-6)
     assert last_obs(model_env(real, ensemble, dataset, holdout=False))[1] > 9.0  # 20 × 0.5 without it
+
+
+def test_start_states_all_resets_to_any_observation_of_the_dataset(envs):
+    """``start_states``: episode_starts resets only to the dataset's episode starts; all to any
+    observation a row of the dataset starts from."""
+    from powerkit.stages import model_env
+
+    real = envs["CartPole-v1"]
+    member = DriftMember(real.obs_shape, real.action_spec)
+    ensemble = SimpleNamespace(member=member, params={"scale": jnp.ones((1, 4)), "drift": jnp.zeros((1, 4))},
+                               holdout_params=None)
+    frames = np.arange(40, dtype=np.float32).reshape(10, 4) / 100
+    dataset = SimpleNamespace(start_obs=frames[:1], frames=frames, obs_index=np.array([0, 2, 4, 6, 8]))
+
+    def reset_obs(env):
+        keys = jax.random.split(jax.random.PRNGKey(0), 200)
+        return {tuple(np.asarray(env.reset_to_member(k, 0)[0]).round(4)) for k in keys}
+
+    assert reset_obs(model_env(real, ensemble, dataset, holdout=False)) == {tuple(frames[0].round(4))}
+    every = reset_obs(model_env(real, ensemble, dataset, holdout=False, start_states="all"))
+    assert every == {tuple(frames[i].round(4)) for i in (0, 2, 4, 6, 8)}
