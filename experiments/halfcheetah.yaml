@@ -16,10 +16,16 @@
 # (median 271); the online GRU PPO reached 1,713 greedy on 1M real steps. The stage took
 # 3,858 s with three other runs on the cores and before curation stopped collecting
 # HalfCheetah's episodes twice. This manifest at 3 seeds is the Brax study's dr-at-100% cell
-# (2026-12-18, docs/results.md): real-env IQM -190.8 [-610.4, 414.1] (random -351.3), far
-# below the median behaviour checkpoint: the 3 x 200 models underfit HalfCheetah (½·MSE
-# train 5.1e-2; the paper's HalfCheetah model is 10 x 256). Stages: world models 933 s,
-# agent 277 s (3 seeds), evaluate 151 s.
+# (docs/results.md). Rerun 2026-12-18 with members trained to the cap (patience_measurements)
+# and imagined states kept in the data's box: real-env IQM -381.4 [-715.3, -187.6] (random
+# -351.3; the first run, before those fixes, -190.8 [-610.4, 414.1]) against the online GRU
+# PPO's 1,487.7: POWER fails here. The 3 x 200 models (½·MSE train 3.8e-2, 22x the paper's)
+# lose the state within 5-10 open-loop steps (val_open_loop_error) where Hopper's hold 20+;
+# more model on this CPU was not better at equal time. Stages: world models 1,444 s, agent
+# 439 s (3 seeds), evaluate 125 s (a slower sitting: the first run took 933/277/151 s).
+# The failure is in the ~30 steps after a reset, where imagined episodes start: with
+# world_model.start_states=all evaluate.seeds=3 the IQM is 697.0 [-72.8, 2,075.6] (0.57x
+# the online PPO from random; seeds -72.8, 2,075.6, 88.2), still short of 0.8x.
 name: halfcheetah
 seed: 0
 

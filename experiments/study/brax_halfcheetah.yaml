@@ -6,10 +6,14 @@
 # Dataset, world models and agent settings are experiments/halfcheetah.yaml's (a run of that
 # manifest with the same --cache leaves this study its dataset and 100% ensemble); its header
 # says what was measured. 3 agent seeds per cell, 20 real episodes each. Measured
-# 2026-12-17/18 (docs/results.md), the 8 cells at 1% and 5%: every one but wm at 1% below
-# the random policy (-351): the agents exploit models whose errors are 8-23x the paper's
-# Table 3 rows; agent 255-367 s per cell (rewritten GRU), evaluation 76-182 s, ensembles
-# 150 s (1%) and 241 s (5%), dataset 2,173 s of wall time (669 s of it paused).
+# 2026-12-17/18 (docs/results.md). First run (before patience_measurements and
+# data_bounds_margin): every 1%/5% cell but wm at 1% below the random policy (-351), dr at
+# 100% -190.8. Rerun 2026-12-18 (dr at 100%, the online cell, the 1% cells): dr at 100%
+# -381.4 [-715.3, -187.6] against the online GRU PPO's 1,487.7 [1,402.5, 1,589.9] (-0.02x
+# from random): the models lose the state in the ~30 steps after a reset (open-loop error),
+# where every imagined episode starts. Stages: ensembles 209 s (1%), 1,444 s (100%); agents
+# 404-439 s per cell; evaluation 113-125 s; the online cell's agent 2,192 s (shared);
+# dataset 2,173 s of wall time (669 s of it paused), cached since.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
