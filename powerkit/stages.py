@@ -390,7 +390,9 @@ def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
     space = real_env.observation_space()
     projection = ObservationProjection.for_env(real_env.env_id, space) if project else None
     if projection is not None and data_bounds_margin is not None:
-        projection = projection.within_data(dataset.frames, data_bounds_margin)
+        # The rows' own frames: a subsample shares the full dataset's frames, rows it left out included.
+        seen = np.unique(np.concatenate([dataset.obs_index, dataset.next_index]))
+        projection = projection.within_data(dataset.frames[seen], data_bounds_margin)
     starts = dataset.start_obs if start_states == "episode_starts" else dataset.frames[np.unique(dataset.obs_index)]
     return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(starts)),
                          real_env.termination_fn, real_env.max_steps, space, real_env.action_space(),

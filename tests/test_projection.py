@@ -202,8 +202,10 @@ def test_data_bounds_margin_keeps_a_rollout_in_the_data_box(envs):
     member = DriftMember(real.obs_shape, real.action_spec)
     params = {"scale": jnp.ones((1, 4)), "drift": jnp.asarray([[0.0, 0.5, 0.0, 0.5]])}
     ensemble = SimpleNamespace(member=member, params=params, holdout_params=None)
-    frames = np.array([[0.0, -1.0, 0.0, -1.0], [0.0, 1.0, 0.0, 1.0]], np.float32)
-    dataset = SimpleNamespace(start_obs=np.zeros((1, 4), np.float32), frames=frames)
+    # The third frame belongs to no row (a subsample left it out): it must not widen the box.
+    frames = np.array([[0.0, -1.0, 0.0, -1.0], [0.0, 1.0, 0.0, 1.0], [0.0, 50.0, 0.0, 50.0]], np.float32)
+    dataset = SimpleNamespace(start_obs=np.zeros((1, 4), np.float32), frames=frames,
+                              obs_index=np.array([0]), next_index=np.array([1]))
 
     def last_obs(env):
         _, state = env.reset_to_member(jax.random.PRNGKey(0), 0)
