@@ -36,6 +36,10 @@ world_model:
   # Brax spaces are unbounded: keep imagined states in the data's box (+10% each side),
   # or one member's error runs a rollout off to returns of -10M (measured 2026-12-18).
   data_bounds_margin: 0.1
+  # Start imagined episodes at any dataset state: the models are wrong in the ~30 steps
+  # after a reset (the cheetah dropping onto the ground, 3% of rows), where episode starts
+  # would put every imagined episode (open-loop error by episode step, docs/results.md).
+  start_states: all
   params:
     hidden_sizes: [256, 256, 256, 256]
     max_steps: 500000

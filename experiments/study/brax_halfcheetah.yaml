@@ -45,6 +45,10 @@ world_model:
   # Brax spaces are unbounded: keep imagined states in the data's box (+10% each side),
   # or one member's error runs a rollout off to returns of -10M (measured 2026-12-18).
   data_bounds_margin: 0.1
+  # Start imagined episodes at any dataset state: the models are wrong in the ~30 steps
+  # after a reset (the cheetah dropping onto the ground, 3% of rows), where episode starts
+  # would put every imagined episode (open-loop error by episode step, docs/results.md).
+  start_states: all
   params:
     hidden_sizes: [200, 200, 200]
     max_steps: 100000
@@ -69,6 +73,7 @@ sweep:
   sampler.plugin: [wm, dr, dr_step, dr_prob]
   dataset.params.ratio: [1, 5]
   include:
-    - {sampler.plugin: dr, dataset.params.ratio: 100}
+    # The headline cell (POWER against the online PPO) at 5 seeds: its 3-seed CI was too wide to tell.
+    - {sampler.plugin: dr, dataset.params.ratio: 100, evaluate.seeds: 5}
     # The online baseline: the same agent and budget in the real env (no dataset, models or sampler).
     - {agent.plugin: ppo_online, sampler.plugin: dr, dataset.params.ratio: 100}
