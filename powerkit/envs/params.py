@@ -32,3 +32,12 @@ class BraxEnvParams(Params):
         if value not in choices:
             raise ValueError(f"{value!r} is not {what} (choices: {', '.join(choices)})")
         return value
+
+
+class PixelParams(Params):
+    """The side view of a physics env (``envs/pixels.py``): what a frame shows, in metres."""
+
+    size: int = Field(64, ge=16, le=512, description="Frame height and width in pixels (square RGB frames).")
+    view_width: float = Field(3.0, gt=0, description="Metres of the world across a frame; the camera follows the root body.")
+    mark_spacing: float = Field(0.5, gt=0, description="Width in metres of each ground stripe, so a still frame shows motion.")
+    ground_fraction: float = Field(0.2, ge=0.05, le=0.6, description="Share of the frame's height below the ground line.")
