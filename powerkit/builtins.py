@@ -10,7 +10,7 @@ from __future__ import annotations
 from powerkit.agents.bc.params import BCParams
 from powerkit.agents.ppo.params import OnlinePPOParams, RecurrentPPOParams
 from powerkit.config import NoParams
-from powerkit.data.params import CuratedDatasetParams, FileDatasetParams
+from powerkit.data.params import CuratedDatasetParams, FileDatasetParams, VD4RLDatasetParams
 from powerkit.envs.params import BraxEnvParams, GymnaxEnvParams
 from powerkit.evaluate.params import RealEnvEvalParams
 from powerkit.hookspecs import hookimpl
@@ -45,6 +45,11 @@ def powerkit_register(registry) -> None:
         "dataset", "file", params=FileDatasetParams,
         factory="powerkit.data.files:load_dataset",
         description="A dataset .npz written by powerkit.",
+    )
+    registry.add(
+        "dataset", "vd4rl", params=VD4RLDatasetParams,
+        factory="powerkit.data.vd4rl:load_vd4rl",
+        description="V-D4RL's pixel episodes (.npz per episode) from a local folder; needs a pixel env.",
     )
     registry.add(
         "world_model", "mlp", params=MLPWorldModelParams,

@@ -92,7 +92,7 @@ def test_builtins_are_listed_with_the_powerkit_distribution():
     found = {(c.kind, c.name) for c in registry.components() if c.distribution == "powerkit"}
     assert BUILTINS <= found
     assert registry.get("sampler", "dr").version  # the installed powerkit's version
-    assert registry.names("dataset") == ["curated", "file"]
+    assert registry.names("dataset") == ["curated", "file", "vd4rl"]
     kinds = [KINDS.index(c.kind) for c in registry.components()]
     assert kinds == sorted(kinds)
     assert registry.broken == []

@@ -50,3 +50,20 @@ class FileDatasetParams(DatasetParams):
             raise ValueError(f"{path}: {what} (make a dataset file with `dataset: curated` and `save_to`, "
                              "or check the path; relative paths are from the working directory)")
         return path
+
+
+class VD4RLDatasetParams(DatasetParams):
+    """V-D4RL's pixel datasets (one .npz per episode, DreamerV2's layout), from a local folder."""
+
+    path: str = Field(..., description="The folder holding the episode .npz files, e.g. "
+                      "vd4rl/main/cheetah_run/medium/64px (nothing is downloaded).")
+
+    @field_validator("path")
+    @classmethod
+    def _path_is_a_folder(cls, path: str) -> str:
+        folder = Path(path).expanduser()
+        if not folder.is_dir():
+            what = "is a file, not a folder" if folder.is_file() else "no such folder"
+            raise ValueError(f"{path}: {what} (point it at the folder of V-D4RL's episode .npz files; "
+                             "relative paths are from the working directory)")
+        return path
