@@ -282,3 +282,39 @@ def test_collected_data_stores_each_observation_once_with_consistent_episodes(ra
     order = np.argsort(data.obs_index)
     going_on = ~(data.terminated | data.timeout)[order][:-1]
     np.testing.assert_array_equal(next_obs[order[:-1]][going_on], obs[order[1:]][going_on])
+
+
+def _two_episodes_of_frames() -> Transitions:
+    """Episodes of 3 and 2 rows laid out by frames_once, rows shuffled as curation does."""
+    obs = np.arange(5, dtype=np.float32)[:, None] * np.ones((1, 2), np.float32)
+    next_obs = np.array([1, 2, 10, 4, 11], np.float32)[:, None] * np.ones((1, 2), np.float32)
+    links = np.array([True, True, False, True, False])
+    frames, obs_index, next_index = frames_once(obs, next_obs, links)
+    perm = np.array([3, 0, 4, 2, 1])
+    return Transitions(frames=frames, obs_index=obs_index[perm], next_index=next_index[perm],
+                       action=np.zeros(5, np.int32), reward=np.zeros(5, np.float32),
+                       terminated=np.zeros(5, bool), timeout=np.zeros(5, bool),
+                       episode_id=np.array([0, 0, 0, 1, 1])[perm], start_index=np.array([0, 3]))
+
+
+def test_frame_stacks_are_the_last_k_frames_of_the_episode_by_index():
+    data = _two_episodes_of_frames()
+    stacks = data.stack_index(3)
+    values = data.frames[stacks][..., 0]  # each frame's value names it
+    # frames: 0 1 2 3 4 (every s), then 10 (episode 0's last s'), 11 (episode 1's)
+    np.testing.assert_array_equal(values, [[0, 0, 0], [0, 0, 1], [0, 1, 2], [3, 3, 3], [3, 3, 4],
+                                           [1, 2, 10], [3, 4, 11]])
+    batch = data.stacked_batch(np.arange(5), stacks)
+    assert batch.obs.shape == (5, 3, 2)
+    for r in range(5):  # s' of a row is its s's stack moved on by one frame
+        np.testing.assert_array_equal(batch.next_obs[r, :-1], batch.obs[r, 1:])
+
+
+def test_frame_stacks_survive_a_subsample_and_a_file(tmp_path):
+    data = _two_episodes_of_frames()
+    few = data.rows(np.array([0]))  # one row left; its frames' predecessors are still known
+    np.testing.assert_array_equal(few.stack_index(3), data.stack_index(3))
+    back = Transitions.load(data.save(tmp_path / "d.npz"))
+    np.testing.assert_array_equal(back.frame_prev, data.frame_prev)
+    with pytest.raises(PowerkitError, match="frame_prev"):
+        Transitions(**{**data.__dict__, "frame_prev": np.zeros(3, np.int64)})

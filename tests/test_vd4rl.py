@@ -48,6 +48,10 @@ def test_a_transition_is_the_previous_image_the_action_that_led_on_and_the_next_
     # The first episode ran out of time (is_last, not terminal); the second ended by the env.
     assert data.timeout.tolist() == [False, False, False, True, False, False, False]
     assert data.terminated.tolist() == [False] * 6 + [True]
+    # Stacks of the last 3 images are indices into the episode; the second starts afresh.
+    stacks = data.stack_index(3)
+    np.testing.assert_array_equal(data.frames[stacks[data.next_index[2]]], a["image"][1:4])
+    np.testing.assert_array_equal(data.frames[stacks[data.obs_index[4]]], b["image"][[0, 0, 0]])
 
 
 def test_a_file_holding_two_episodes_is_split_at_is_first(tmp_path):

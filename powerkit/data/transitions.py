@@ -82,6 +82,10 @@ class Transitions:
     env_id: str = ""
     source: str = ""
     behavior_returns: list[float] = field(default_factory=list)
+    # [F] int64: the frame before each frame in its episode (itself at a start): how a stack
+    # of the last k frames is gathered by index. Derived from the rows when not given, and
+    # kept through ``rows``/``subsample`` (which drop rows, not frames).
+    frame_prev: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.obs_index)
@@ -97,6 +101,10 @@ class Transitions:
             idx = getattr(self, key)
             if len(idx) and (idx.min() < 0 or idx.max() >= f):
                 raise PowerkitError(f"dataset: '{key}' points outside the {f} stored observations")
+        if self.frame_prev is None:
+            object.__setattr__(self, "frame_prev", previous_frames(f, self.obs_index, self.next_index))
+        elif len(self.frame_prev) != f or (f and (self.frame_prev.min() < 0 or self.frame_prev.max() >= f)):
+            raise PowerkitError(f"dataset: 'frame_prev' must point into the {f} stored observations, one per frame")
 
     @classmethod
     def from_arrays(
@@ -161,6 +169,20 @@ class Transitions:
         return Batch(self.frames[self.obs_index[idx]], self.action[idx], self.reward[idx],
                      self.frames[self.next_index[idx]])
 
+    def stack_index(self, k: int) -> np.ndarray:
+        """``[F, k]``: for each frame, the frames of its stack of the last ``k``, oldest first
+        (an episode's first frame repeated before it has ``k - 1`` predecessors), as indices."""
+        out = np.empty((len(self.frames), k), np.int64)
+        out[:, k - 1] = np.arange(len(self.frames))
+        for j in range(k - 2, -1, -1):
+            out[:, j] = self.frame_prev[out[:, j + 1]]
+        return out
+
+    def stacked_batch(self, idx: np.ndarray, stacks: np.ndarray) -> Batch:
+        """Rows ``idx`` with observations as stacks (``stack_index(k)``): ``[B, k, *frame_shape]``."""
+        return Batch(self.frames[stacks[self.obs_index[idx]]], self.action[idx], self.reward[idx],
+                     self.frames[stacks[self.next_index[idx]]])
+
     def rows(self, idx: np.ndarray, source: str | None = None) -> "Transitions":
         """The rows ``idx`` over the same frames (no observation is copied)."""
         return dataclasses.replace(
@@ -210,6 +232,7 @@ class Transitions:
                     source=np.str_(self.source),
                     behavior_returns=np.asarray(self.behavior_returns, np.float64),
                     **{k: getattr(self, k) for k in ARRAY_KEYS},
+                    frame_prev=self.frame_prev,
                 )
             os.chmod(tmp, new_file_mode())
             os.replace(tmp, path)
@@ -254,10 +277,19 @@ class Transitions:
                 **{k: contents[k].astype(np.int64) for k in ("obs_index", "next_index", "episode_id", "start_index")},
                 action=_action_array(contents["action"]), reward=contents["reward"].astype(np.float32),
                 terminated=contents["terminated"].astype(bool), timeout=contents["timeout"].astype(bool),
+                frame_prev=contents["frame_prev"].astype(np.int64) if "frame_prev" in contents else None,
                 **meta,
             )
         except PowerkitError as exc:
             raise PowerkitError(f"dataset file {path}: {exc}") from exc
+
+
+def previous_frames(num_frames: int, obs_index: np.ndarray, next_index: np.ndarray) -> np.ndarray:
+    """``[F]``: each row's ``s'`` has its ``s`` as the frame before it; every other frame (an
+    episode's start, or a frame no row leads to) is its own predecessor."""
+    prev = np.arange(num_frames, dtype=np.int64)
+    prev[next_index] = obs_index
+    return prev
 
 
 def frames_once(obs: np.ndarray, next_obs: np.ndarray, links: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
