@@ -15,7 +15,7 @@ from powerkit.envs.params import BraxEnvParams, GymnaxEnvParams
 from powerkit.evaluate.params import RealEnvEvalParams
 from powerkit.hookspecs import hookimpl
 from powerkit.samplers import params as sampler_params
-from powerkit.worldmodels.params import MLPWorldModelParams
+from powerkit.worldmodels.params import ConvWorldModelParams, MLPWorldModelParams
 
 
 @hookimpl
@@ -55,6 +55,11 @@ def powerkit_register(registry) -> None:
         "world_model", "mlp", params=MLPWorldModelParams,
         factory="powerkit.worldmodels.mlp:make_mlp_world_model",
         description="An ensemble of MLPs predicting Δobs and reward, trained vmapped over members.",
+    )
+    registry.add(
+        "world_model", "conv", params=ConvWorldModelParams,
+        factory="powerkit.worldmodels.conv:make_conv_world_model",
+        description="An ensemble of convolutional models over stacks of frames (encoder, dynamics, decoder, reward).",
     )
     for name, params, factory, description in [
         ("dr", sampler_params.DRParams, "dr:make_dr", "Domain randomisation: a uniformly random member per episode."),

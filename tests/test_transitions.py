@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -304,10 +306,13 @@ def test_frame_stacks_are_the_last_k_frames_of_the_episode_by_index():
     # frames: 0 1 2 3 4 (every s), then 10 (episode 0's last s'), 11 (episode 1's)
     np.testing.assert_array_equal(values, [[0, 0, 0], [0, 0, 1], [0, 1, 2], [3, 3, 3], [3, 3, 4],
                                            [1, 2, 10], [3, 4, 11]])
-    batch = data.stacked_batch(np.arange(5), stacks)
-    assert batch.obs.shape == (5, 3, 2)
+    stacked = dataclasses.replace(data, frame_stack=3)  # observations as stacks, concatenated
+    assert stacked.obs_shape == (6,)
+    batch = stacked.batch(np.arange(5))
+    assert batch.obs.shape == (5, 6)
     for r in range(5):  # s' of a row is its s's stack moved on by one frame
-        np.testing.assert_array_equal(batch.next_obs[r, :-1], batch.obs[r, 1:])
+        np.testing.assert_array_equal(batch.next_obs[r, :-2], batch.obs[r, 2:])
+    np.testing.assert_array_equal(stacked.start_obs[:, ::2], [[0, 0, 0], [3, 3, 3]])
 
 
 def test_frame_stacks_survive_a_subsample_and_a_file(tmp_path):

@@ -18,6 +18,7 @@ reused, and a corrupt or foreign file is an error that names the file and the pr
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -86,6 +87,10 @@ class Transitions:
     # of the last k frames is gathered by index. Derived from the rows when not given, and
     # kept through ``rows``/``subsample`` (which drop rows, not frames).
     frame_prev: np.ndarray | None = None
+    # Observations as stacks of the last ``frame_stack`` frames, concatenated on the last
+    # (channel) axis: ``[H, W, C]`` frames give ``[H, W, C·k]`` observations. A view: the
+    # frames stay single; ``dataclasses.replace(data, frame_stack=k)`` asks for stacks.
+    frame_stack: int = 1
 
     def __post_init__(self) -> None:
         n = len(self.obs_index)
@@ -145,29 +150,40 @@ class Transitions:
 
     # --- views -------------------------------------------------------------------------
 
+    def observe(self, frame_index: np.ndarray) -> np.ndarray:
+        """The observations of frames ``frame_index``: the frames themselves, or their stacks."""
+        if self.frame_stack == 1:
+            return self.frames[frame_index]
+        return stack_channels(self.frames[self._stacks[frame_index]], self.frames.ndim - 1)
+
+    @functools.cached_property
+    def _stacks(self) -> np.ndarray:
+        return self.stack_index(self.frame_stack)
+
     @property
     def obs(self) -> np.ndarray:
-        return self.frames[self.obs_index]
+        return self.observe(self.obs_index)
 
     @property
     def next_obs(self) -> np.ndarray:
-        return self.frames[self.next_index]
+        return self.observe(self.next_index)
 
     @property
     def start_obs(self) -> np.ndarray:
-        return self.frames[self.start_index]
+        return self.observe(self.start_index)
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
-        return tuple(int(d) for d in self.frames.shape[1:])
+        shape = tuple(int(d) for d in self.frames.shape[1:])
+        return shape if self.frame_stack == 1 else (*shape[:-1], shape[-1] * self.frame_stack)
 
     def __len__(self) -> int:
         return len(self.obs_index)
 
     def batch(self, idx: np.ndarray) -> Batch:
         """Rows ``idx``, gathered from the frames."""
-        return Batch(self.frames[self.obs_index[idx]], self.action[idx], self.reward[idx],
-                     self.frames[self.next_index[idx]])
+        return Batch(self.observe(self.obs_index[idx]), self.action[idx], self.reward[idx],
+                     self.observe(self.next_index[idx]))
 
     def stack_index(self, k: int) -> np.ndarray:
         """``[F, k]``: for each frame, the frames of its stack of the last ``k``, oldest first
@@ -177,11 +193,6 @@ class Transitions:
         for j in range(k - 2, -1, -1):
             out[:, j] = self.frame_prev[out[:, j + 1]]
         return out
-
-    def stacked_batch(self, idx: np.ndarray, stacks: np.ndarray) -> Batch:
-        """Rows ``idx`` with observations as stacks (``stack_index(k)``): ``[B, k, *frame_shape]``."""
-        return Batch(self.frames[stacks[self.obs_index[idx]]], self.action[idx], self.reward[idx],
-                     self.frames[stacks[self.next_index[idx]]])
 
     def rows(self, idx: np.ndarray, source: str | None = None) -> "Transitions":
         """The rows ``idx`` over the same frames (no observation is copied)."""
@@ -282,6 +293,17 @@ class Transitions:
             )
         except PowerkitError as exc:
             raise PowerkitError(f"dataset file {path}: {exc}") from exc
+
+
+def stack_channels(stacked, frame_ndim: int):
+    """``[..., k, *frame]`` -> the frames concatenated on their last axis (``[..., H, W, k·C]``
+    for images), oldest first; numpy or jax."""
+    if isinstance(stacked, np.ndarray):
+        xp = np
+    else:
+        import jax.numpy as xp
+    moved = xp.moveaxis(stacked, -(frame_ndim + 1), -2)  # [..., H, W, k, C]
+    return moved.reshape(*moved.shape[:-2], moved.shape[-2] * moved.shape[-1])
 
 
 def previous_frames(num_frames: int, obs_index: np.ndarray, next_index: np.ndarray) -> np.ndarray:

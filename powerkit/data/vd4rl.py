@@ -14,6 +14,7 @@ frames by index, as curated datasets do.
 
 from __future__ import annotations
 
+import dataclasses
 import zipfile
 from pathlib import Path
 
@@ -124,9 +125,12 @@ def load_vd4rl(params: VD4RLDatasetParams, ctx) -> Transitions:
     """The plugin's factory: the folder's episodes, refused when they do not fit the env."""
     data = read_vd4rl(params.path)
     env = ctx.env
-    if data.obs_shape != tuple(env.obs_shape):
+    frame, observed = data.obs_shape, tuple(env.obs_shape)
+    if len(observed) == 3 and observed[:2] == frame[:2] and observed[2] % frame[2] == 0:
+        data = dataclasses.replace(data, frame_stack=observed[2] // frame[2])  # the env's stack of frames
+    if data.obs_shape != observed:
         raise PowerkitError(
-            f"dataset.params.path: {params.path} holds frames of shape {list(data.obs_shape)}, but "
+            f"dataset.params.path: {params.path} holds frames of shape {list(frame)}, but "
             f"{env.env_id}'s observations are {list(env.obs_shape)} (V-D4RL is pixels: the env needs a "
             "pixel view of the same size, and the world model must be one over pixels)")
     if env.action_spec.discrete or data.action.shape[1] != env.action_spec.size:

@@ -70,3 +70,20 @@ class MLPWorldModelParams(EnsembleTrainingParams):
 
     hidden_sizes: list[int] = Field([256, 256, 256], min_length=1, description="Widths of the hidden layers.")
     activation: Literal["swish", "relu", "tanh"] = Field("swish", description="Hidden-layer activation.")
+
+
+class ConvWorldModelParams(EnsembleTrainingParams):
+    """A convolutional member over stacks of frames (paper Table 6; ``worldmodels/conv.py``):
+    encoder, fully connected dynamics, a decoder to the next frame, a reward head."""
+
+    encoder_channels: list[int] = Field(
+        [64, 128, 256], min_length=3, max_length=3,
+        description="Channels of the three 3x3 stride-2 encoder convolutions (Table 6: 64, 128, 256).")
+    dynamics_hidden: list[int] = Field([256, 256], min_length=1, description="Widths of the fully connected dynamics.")
+    decoder_channels: int = Field(64, ge=1, description="Channels of the decoder's 1/8 and 1/2 resolution maps.")
+    reward_hidden: int = Field(256, ge=1, description="Width of the reward head's hidden layer (Table 6: 256).")
+    decoder: Literal["subpixel", "transposed"] = Field(
+        "subpixel", description="Upsampling by 4 then 2: subpixel (a convolution, then depth-to-space) or "
+        "transposed (Table 6's transposed convolutions, kernels twice the stride); subpixel is cheaper on a CPU.")
+    lr: float = Field(1e-4, gt=0, description="Adam learning rate at the start (Table 6: 1e-4).")
+    batch_size: int = Field(8, ge=1, description="Minibatch size per member (Table 6: 8).")

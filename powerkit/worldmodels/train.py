@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from powerkit.data.transitions import Batch, Transitions
+from powerkit.data.transitions import Batch, Transitions, stack_channels
 from powerkit.errors import PowerkitError
 from powerkit.worldmodels.member import WorldModelMember, example_batch, init_ensemble, num_members
 from powerkit.worldmodels.params import EnsembleTrainingParams
@@ -32,19 +32,26 @@ class DeviceRows(NamedTuple):
     next_index: jax.Array  # [N]
     action: jax.Array
     reward: jax.Array
+    stacks: jax.Array | None = None  # [F, k] when observations are stacks of k frames
 
     @classmethod
     def of(cls, data: Transitions) -> "DeviceRows":
+        stacks = jnp.asarray(data.stack_index(data.frame_stack)) if data.frame_stack > 1 else None
         return cls(jnp.asarray(data.frames), jnp.asarray(data.obs_index), jnp.asarray(data.next_index),
-                   jnp.asarray(data.action), jnp.asarray(data.reward))
+                   jnp.asarray(data.action), jnp.asarray(data.reward), stacks)
 
     @property
     def size(self) -> int:
         return int(self.obs_index.shape[0])
 
+    def observe(self, frame_index: jax.Array) -> jax.Array:
+        if self.stacks is None:
+            return self.frames[frame_index]
+        return stack_channels(self.frames[self.stacks[frame_index]], self.frames.ndim - 1)
+
     def batch(self, idx: jax.Array) -> Batch:
-        return Batch(self.frames[self.obs_index[idx]], self.action[idx], self.reward[idx],
-                     self.frames[self.next_index[idx]])
+        return Batch(self.observe(self.obs_index[idx]), self.action[idx], self.reward[idx],
+                     self.observe(self.next_index[idx]))
 
     def all(self) -> Batch:
         return self.batch(jnp.arange(self.size))

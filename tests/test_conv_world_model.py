@@ -1,0 +1,113 @@
+"""`world_model: conv` (worldmodels/conv.py): a member over stacks of frames."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from powerkit.data.transitions import Transitions, frames_once
+from powerkit.envs.spaces import ActionSpec
+from powerkit.errors import PowerkitError
+from powerkit.worldmodels.conv import ConvMember, check_frame_shape
+from powerkit.worldmodels.params import ConvWorldModelParams, EnsembleTrainingParams
+from powerkit.worldmodels.train import member_keys_for, train_members
+
+ACTION = ActionSpec(False, 2, (-1.0, -1.0), (1.0, 1.0))
+SIZE, STACK = 32, 2
+
+
+def tiny(decoder: str = "subpixel") -> ConvMember:
+    return ConvMember((SIZE, SIZE, 3 * STACK), ACTION, (8, 16, 16), (64,), 16, 32, decoder)
+
+
+@pytest.fixture(scope="module")
+def rising_cheetah() -> Transitions:
+    """Episodes of a rigid cheetah drawn by the side view, rising or sinking at its own
+    vertical speed each: the next frame is the body moved by a speed that only a stack of two
+    frames shows, and the reward is that speed. Actions are noise."""
+    from brax import envs
+
+    from powerkit.envs.params import PixelParams
+    from powerkit.envs.pixels import side_view
+
+    sys = envs.get_environment("halfcheetah", backend="generalized").sys
+    view = side_view(sys, PixelParams(size=SIZE, view_width=2.0, mark_spacing=0.25), env_id="halfcheetah")
+    rng = np.random.default_rng(0)
+    obs, next_obs, links, rewards, episode = [], [], [], [], []
+    length = 12
+    for e in range(40):
+        speed = rng.uniform(-0.06, 0.06)  # metres per step: up to 1 px at 16 px per metre
+        q = np.repeat(np.asarray(sys.init_q)[None], length + 1, 0)
+        q[:, 0] += rng.uniform(0, 1)
+        q[:, 1] += rng.uniform(-0.2, 0.2) + speed * np.arange(length + 1)
+        frames = view.render(q)
+        obs.append(frames[:-1])
+        next_obs.append(frames[1:])
+        links.append(np.arange(length) < length - 1)
+        rewards.append(np.full(length, speed * 10, np.float32))
+        episode.append(np.full(length, e))
+    obs, next_obs, links = np.concatenate(obs), np.concatenate(next_obs), np.concatenate(links)
+    frames, obs_index, next_index = frames_once(obs, next_obs, links)
+    n = len(obs_index)
+    return Transitions(frames=frames, obs_index=obs_index, next_index=next_index,
+                       action=rng.uniform(-1, 1, (n, 2)).astype(np.float32), reward=np.concatenate(rewards),
+                       terminated=np.zeros(n, bool), timeout=~links, episode_id=np.concatenate(episode),
+                       start_index=np.flatnonzero(np.concatenate([[True], ~links[:-1]])), frame_stack=STACK)
+
+
+def test_apply_moves_the_stack_on_by_the_predicted_frame(rising_cheetah):
+    member = tiny()
+    batch = rising_cheetah.batch(np.arange(4))
+    assert batch.obs.shape == (4, SIZE, SIZE, 3 * STACK) and batch.obs.dtype == np.uint8
+    params = member.init(jax.random.PRNGKey(0), batch)
+    next_obs, reward, _ = member.apply(params, jnp.asarray(batch.obs), jnp.asarray(batch.action))
+    assert next_obs.shape == batch.obs.shape and reward.shape == (4,)
+    np.testing.assert_array_equal(np.asarray(next_obs[..., :-3]), batch.obs[..., 3:])  # the older frames, moved
+    assert float(next_obs.min()) >= 0 and float(next_obs.max()) <= 255
+    one, one_reward, _ = member.apply(params, jnp.asarray(batch.obs[0]), jnp.asarray(batch.action[0]))
+    np.testing.assert_allclose(np.asarray(one), np.asarray(next_obs[0]), atol=1e-3)
+    for decoder in ("subpixel", "transposed"):  # both decoders map back onto the frame
+        m = tiny(decoder)
+        out, _, _ = m.apply(m.init(jax.random.PRNGKey(1), batch), jnp.asarray(batch.obs), jnp.asarray(batch.action))
+        assert out.shape == batch.obs.shape
+
+
+def test_an_ensemble_reads_motion_from_the_stack_on_held_out_episodes(rising_cheetah):
+    """Two members trained vmapped: the reward (the vertical speed, which no single frame
+    shows) is learned from the stack, and the next frame is no worse than copying the last.
+    (Whether a model beats copying on real data is measured in the pipeline's results.)"""
+    train = rising_cheetah.rows(np.flatnonzero(rising_cheetah.episode_id < 32))
+    val = rising_cheetah.rows(np.flatnonzero(rising_cheetah.episode_id >= 32))
+    member = tiny()
+    cfg = EnsembleTrainingParams(lr=2e-3, batch_size=16, feed="device")
+    init_keys, data_keys = member_keys_for(jax.random.PRNGKey(0), 2)
+    params, _, _ = train_members(member, cfg, train, val, train.batch(np.arange(len(train))), init_keys,
+                                 data_keys, fixed_steps=300)
+    batch = val.batch(np.arange(len(val)))
+    target = batch.next_obs[..., -3:].astype(np.float32) / 255
+    copy_last = float(((batch.obs[..., -3:].astype(np.float32) / 255 - target) ** 2).mean())
+    pixel = np.asarray(jax.vmap(lambda p: member.loss(p, batch)[1])(params))
+
+    def reward_nmse(p):
+        _, reward = member.predict(p, jnp.asarray(batch.obs), jnp.asarray(batch.action))
+        return ((reward - batch.reward) ** 2).mean() / batch.reward.var()
+
+    assert np.all(np.asarray(jax.vmap(reward_nmse)(params)) < 0.75)
+    assert np.all(pixel < copy_last), (pixel, copy_last)
+
+
+def test_frames_that_the_strides_cannot_map_and_vectors_are_refused():
+    with pytest.raises(PowerkitError, match="36x36 do not divide by 8"):
+        check_frame_shape((36, 36, 9))
+    with pytest.raises(PowerkitError, match="vector observations need world_model: mlp"):
+        check_frame_shape((17,))
+    with pytest.raises(PowerkitError, match="use 3 layers"):
+        ConvMember((32, 32, 3), ACTION, (8, 8))
+
+
+def test_params_follow_table_6_by_default():
+    p = ConvWorldModelParams()
+    assert p.encoder_channels == [64, 128, 256] and p.lr == 1e-4 and p.batch_size == 8
+    assert dataclasses.is_dataclass(tiny()) and ConvMember.from_json(tiny().to_json()) == tiny()
