@@ -111,3 +111,18 @@ def test_params_follow_table_6_by_default():
     p = ConvWorldModelParams()
     assert p.encoder_channels == [64, 128, 256] and p.lr == 1e-4 and p.batch_size == 8
     assert dataclasses.is_dataclass(tiny()) and ConvMember.from_json(tiny().to_json()) == tiny()
+
+
+def test_members_in_turn_compute_what_vmapped_members_do(rising_cheetah):
+    """On a CPU the ensemble runs its members one after another in one program (vmapped
+    convolutions are slow there); both ways give the same losses."""
+    from powerkit.worldmodels.member import init_ensemble, over_members
+
+    batch = rising_cheetah.batch(np.arange(8))
+    vmapped, in_turn = (dataclasses.replace(tiny(), member_axis=axis) for axis in ("vmap", "map"))
+    assert in_turn.map_members and not vmapped.map_members
+    params = init_ensemble(vmapped, jax.random.split(jax.random.PRNGKey(0), 3), batch)
+    a = jax.jit(over_members(vmapped, lambda p: vmapped.loss(p, batch)[0]))(params)
+    b = jax.jit(over_members(in_turn, lambda p: in_turn.loss(p, batch)[0]))(params)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5)
+    assert a.shape == (3,) and len(set(np.asarray(a).round(6))) == 3  # each member its own init

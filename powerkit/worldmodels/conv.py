@@ -91,6 +91,13 @@ class ConvMember:
     decoder_channels: int = 64
     reward_hidden: int = 256
     decoder: str = "subpixel"
+    # How an ensemble runs its members: "vmap", "map" (lax.map: one after another in one
+    # program) or "auto": map on a CPU, where vmapped convolutions are several times slower.
+    member_axis: str = "auto"
+
+    @property
+    def map_members(self) -> bool:
+        return self.member_axis == "map" or (self.member_axis == "auto" and jax.default_backend() == "cpu")
 
     def __post_init__(self):
         check_frame_shape(self.obs_shape, len(self.encoder_channels))

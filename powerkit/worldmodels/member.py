@@ -53,6 +53,22 @@ def init_ensemble(member: WorldModelMember, keys: jax.Array, example: Batch) -> 
     return jax.vmap(lambda key: member.init(key, example))(keys)
 
 
+def over_members(member: WorldModelMember, fn):
+    """``fn`` over the leading member axis of its arguments: ``vmap``, or the members one
+    after another in the same program (unrolled: ``lax.map``'s loop body runs a convolution's
+    backward pass ~10x slower on XLA:CPU) where the member asks with ``map_members``. A
+    convolution vmapped over its weights becomes a grouped convolution that XLA:CPU runs
+    several times slower than the members' own convolutions in turn
+    (benchmarks/visual_world_model.py); on a GPU the vmapped program is the fast one."""
+    if getattr(member, "map_members", False):
+        def in_turn(*args):
+            count = jax.tree.leaves(args)[0].shape[0]
+            outs = [fn(*jax.tree.map(lambda x: x[i], args)) for i in range(count)]
+            return jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+        return in_turn
+    return jax.vmap(fn)
+
+
 def num_members(params: Any) -> int:
     return int(jax.tree.leaves(params)[0].shape[0])
 

@@ -20,7 +20,7 @@ import optax
 
 from powerkit.data.transitions import Batch, Transitions, stack_channels
 from powerkit.errors import PowerkitError
-from powerkit.worldmodels.member import WorldModelMember, example_batch, init_ensemble, num_members
+from powerkit.worldmodels.member import WorldModelMember, example_batch, init_ensemble, num_members, over_members
 from powerkit.worldmodels.params import EnsembleTrainingParams
 
 
@@ -174,7 +174,7 @@ def _step_all(member: WorldModelMember, tx: optax.GradientTransformation) -> Cal
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, reported
 
-    return jax.vmap(step_member)
+    return over_members(member, step_member)
 
 
 def _epoch_batches(member_keys, epoch_idx, n_train: int, batch_size: int) -> jax.Array:
@@ -232,14 +232,14 @@ def make_eval(member: WorldModelMember) -> Callable:
 
     def evaluate(params, data: DeviceRows | EncodedRows):
         batch = data.all()
-        return jax.vmap(lambda p: member.loss(p, batch)[0])(params)
+        return over_members(member, lambda p: member.loss(p, batch)[0])(params)
 
     return evaluate
 
 
 def make_host_eval(member: WorldModelMember, chunk: int = 4096) -> Callable:
     """``make_eval`` over a split in host memory, ``chunk`` rows at a time (row-weighted mean)."""
-    loss = jax.jit(lambda params, batch: jax.vmap(lambda p: member.loss(p, batch)[0])(params))
+    loss = jax.jit(lambda params, batch: over_members(member, lambda p: member.loss(p, batch)[0])(params))
 
     def evaluate(params, data: HostRows):
         total, rows = 0.0, 0
@@ -429,7 +429,7 @@ def split_metrics(member: WorldModelMember, params: Any, data: Transitions, targ
             err = jnp.concatenate([(next_obs - batch.next_obs).reshape(len(reward), -1),
                                    (reward - batch.reward)[:, None]], axis=1)
             return (err.astype(jnp.float32) ** 2).sum(0)
-        return jax.vmap(one)(params)
+        return over_members(member, one)(params)
 
     total = 0.0
     for start in range(0, len(data), chunk):
@@ -505,7 +505,7 @@ def open_loop_error(member: WorldModelMember, params: Any, data: Transitions,
                 next_obs, _, _ = member.apply(p, obs, action)
                 return next_obs, next_obs
             return jax.lax.scan(step, start, actions)[1]  # [H, E, *obs]
-        return jax.vmap(one)(params)
+        return over_members(member, one)(params)
 
     predicted = np.swapaxes(np.asarray(rollouts(params), np.float64), 1, 2)  # [M, E, H, *obs]
     sq = ((predicted - truth[None]) ** 2).reshape(*predicted.shape[:3], -1) / var

@@ -1,0 +1,114 @@
+"""Frames/s of the visual world model (``powerkit.worldmodels.conv``) for M members: one
+vmapped program, one program that runs the members in turn (unrolled in one program, what
+``member_axis: auto`` picks on a CPU) and a Python loop of M single-member programs, in
+one process:
+
+- training: one Adam step of every member on its own minibatch of 64x64 stacks (the
+  training program's ``_step_all``), frames/s = M x batch / step time;
+- rollout: one imagined step of N envs spread over the members (each member predicts its
+  N/M envs' next stacks: encode, dynamics, decode), frames/s = N / step time.
+
+Both decoders (``subpixel``, ``transposed``) at the CPU manifest's widths and at Table 6's.
+
+    .venv/bin/python benchmarks/visual_world_model.py [--members 1 5 10] [--batch 8]
+        [--envs 64] [--widths cpu paper] [--decoders subpixel transposed] [--repeats 5] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from powerkit.xla import configure_xla
+
+configure_xla()
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from common import emit_summary, print_table
+from powerkit.data.transitions import Batch
+from powerkit.envs.spaces import ActionSpec
+from powerkit.worldmodels.conv import ConvMember
+from powerkit.worldmodels.member import init_ensemble, member_params, over_members
+from powerkit.worldmodels.train import _step_all
+
+WIDTHS = {"cpu": ((16, 32, 64), (256,), 32), "paper": ((64, 128, 256), (256, 256), 64)}
+ACTION = ActionSpec(False, 6, (-1.0,) * 6, (1.0,) * 6)
+SHAPE = (64, 64, 9)  # three stacked 64x64 RGB frames
+
+
+def _median_time(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())  # compiles
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _batch(rng, lead: tuple[int, ...]) -> Batch:
+    return Batch(jnp.asarray(rng.integers(0, 256, (*lead, *SHAPE), dtype=np.uint8)),
+                 jnp.asarray(rng.uniform(-1, 1, (*lead, 6)).astype(np.float32)),
+                 jnp.asarray(rng.normal(size=lead).astype(np.float32)),
+                 jnp.asarray(rng.integers(0, 256, (*lead, *SHAPE), dtype=np.uint8)))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--members", nargs="+", type=int, default=[1, 5, 10])
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--widths", nargs="+", default=["cpu", "paper"], choices=sorted(WIDTHS))
+    parser.add_argument("--decoders", nargs="+", default=["subpixel", "transposed"])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    rows, summary = [], {"batch": args.batch, "envs": args.envs, "device": jax.devices()[0].device_kind}
+    for width in args.widths:
+        encoder, dynamics, decoder_channels = WIDTHS[width]
+        for decoder in args.decoders:
+            member = ConvMember(SHAPE, ACTION, encoder, dynamics, decoder_channels, 256, decoder, "vmap")
+            mapped = ConvMember(SHAPE, ACTION, encoder, dynamics, decoder_channels, 256, decoder, "map")
+            tx = optax.adam(1e-4)
+            step = jax.jit(_step_all(member, tx))
+            step_map = jax.jit(_step_all(mapped, tx))
+            predict = jax.jit(jax.vmap(lambda p, o, a: member.apply(p, o, a)[:2]))
+            predict_map = jax.jit(over_members(mapped, lambda p, o, a: mapped.apply(p, o, a)[:2]))
+            one_predict = jax.jit(lambda p, o, a: member.apply(p, o, a)[:2])
+            for m in args.members:
+                params = init_ensemble(member, jax.random.split(jax.random.PRNGKey(0), m), _batch(rng, (2,)))
+                opt = jax.vmap(tx.init)(params)
+                batch = _batch(rng, (m, args.batch))
+                vmapped = _median_time(lambda: step(params, opt, batch)[2], args.repeats)
+                in_turn = _median_time(lambda: step_map(params, opt, batch)[2], args.repeats)
+                singles = [jax.tree.map(lambda x: x[i:i + 1], (params, opt, batch)) for i in range(m)]
+                looped = _median_time(lambda: [step(*s)[2] for s in singles], args.repeats)
+                per = max(1, args.envs // m)
+                envs = _batch(rng, (m, per))
+                roll_v = _median_time(lambda: predict(params, envs.obs, envs.action), args.repeats)
+                roll_m = _median_time(lambda: predict_map(params, envs.obs, envs.action), args.repeats)
+                members = [member_params(params, i) for i in range(m)]
+                roll_l = _median_time(lambda: [one_predict(members[i], envs.obs[i], envs.action[i])
+                                               for i in range(m)], args.repeats)
+                train_v, train_m, train_l = (m * args.batch / t for t in (vmapped, in_turn, looped))
+                roll_fv, roll_fm, roll_fl = (m * per / t for t in (roll_v, roll_m, roll_l))
+                rows.append([f"{width} {decoder}", str(m), f"{train_v:,.1f}", f"{train_m:,.1f}", f"{train_l:,.1f}",
+                             f"{looped / vmapped:.2f}x", f"{looped / in_turn:.2f}x", f"{roll_fv:,.0f}",
+                             f"{roll_fm:,.0f}", f"{roll_fl:,.0f}", f"{roll_l / roll_v:.2f}x", f"{roll_l / roll_m:.2f}x"])
+                summary[f"{width}/{decoder}/M{m}"] = {
+                    "train_frames_per_s": {"vmap": round(train_v, 1), "in_turn": round(train_m, 1), "loop": round(train_l, 1)},
+                    "rollout_frames_per_s": {"vmap": round(roll_fv), "in_turn": round(roll_fm), "loop": round(roll_fl)}}
+    print_table(f"visual world model, 64x64x9 stacks, batch {args.batch} per member, {args.envs} envs",
+                ["widths / decoder", "M", "train frames/s: vmap", "in turn", "loop", "vmap ÷ loop",
+                 "in turn ÷ loop", "rollout frames/s: vmap", "in turn", "loop", "vmap ÷ loop", "in turn ÷ loop"], rows)
+    emit_summary(summary, args.json)
+
+
+if __name__ == "__main__":
+    main()
