@@ -43,9 +43,10 @@ def start_collection(real_env, policy: Policy, key, num_envs: int):
     return obs, state, policy.initial_carry(num_envs)
 
 
-def collect_more(real_env, policy: Policy, params, start, key, num_steps: int):
+def collect_more(real_env, policy: Policy, params, start, key, num_steps: int, record_q: bool = False):
     """``num_steps`` more steps from ``start`` (auto-resetting): ``(carry, rows [T, N])``,
-    ``next_obs`` the pre-reset observation where an episode ended."""
+    ``next_obs`` the pre-reset observation where an episode ended. ``record_q``: also the
+    physics' generalized positions of both (``q``, ``next_q``), what frames are drawn from."""
     num_envs = start[0].shape[0]
 
     def step(c, key):
@@ -58,6 +59,8 @@ def collect_more(real_env, policy: Policy, params, start, key, num_steps: int):
         )
         row = {"obs": obs, "action": action, "reward": reward, "next_obs": info["final_observation"],
                "terminated": terminated, "truncated": truncated}
+        if record_q:
+            row.update(q=real_env.render_state(c[1]), next_q=info["final_q"])
         return (next_obs, state, carry), row
 
     return jax.lax.scan(step, start, jax.random.split(key, num_steps))
@@ -109,7 +112,7 @@ def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs
         rows = jax.device_get(rows)
         _refuse_nonfinite(rows, real_env.env_id, r, round_steps)
         parts.append(rows)
-        rows = {k: np.concatenate([p[k] for p in parts]) for k in ROW_FIELDS}
+        rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         episodes = complete_episodes(rows)
         lengths = np.cumsum([e - s + 1 for e, _, s in episodes])
         if len(lengths) and lengths[-1] >= quota:
@@ -132,7 +135,7 @@ def _refuse_nonfinite(rows: dict[str, np.ndarray], env_id: str, round_index: int
 
 
 def _episode_rows(rows: dict[str, np.ndarray], episodes: list[tuple[int, int, int]]) -> dict[str, np.ndarray]:
-    out = {k: np.concatenate([rows[k][s:e + 1, n] for e, n, s in episodes]) for k in ROW_FIELDS}
+    out = {k: np.concatenate([rows[k][s:e + 1, n] for e, n, s in episodes]) for k in rows}
     lengths = np.asarray([e - s + 1 for e, _, s in episodes])
     out["episode"] = np.repeat(np.arange(len(episodes)), lengths)
     ends = np.cumsum(lengths) - 1
@@ -143,16 +146,37 @@ def _episode_rows(rows: dict[str, np.ndarray], episodes: list[tuple[int, int, in
     return out
 
 
-def episodes_to_transitions(parts: list[dict[str, np.ndarray]], action_spec, shuffle_key, **meta) -> Transitions:
+RENDER_CHUNK = 4096  # frames drawn per geometry call (one compiled batch size)
+
+
+def render_frames(view, q: np.ndarray) -> np.ndarray:
+    """``[F, size, size, 3]`` uint8 frames of the positions ``q [F, q_size]``, in fixed-size
+    chunks (the last one padded) so the jitted geometry compiles once."""
+    out = np.empty((len(q), *view.frame_shape), np.uint8)
+    for start in range(0, len(q), RENDER_CHUNK):
+        part = q[start:start + RENDER_CHUNK]
+        padded = np.concatenate([part, np.repeat(part[-1:], RENDER_CHUNK - len(part), 0)])
+        out[start:start + len(part)] = view.render(padded)[: len(part)]
+    return out
+
+
+def episodes_to_transitions(parts: list[dict[str, np.ndarray]], action_spec, shuffle_key, view=None,
+                            frame_stack: int = 1, **meta) -> Transitions:
     """Collected parts (``collect_episodes``' rows, one part per behaviour policy) as one
-    shuffled dataset: every observation once, episode ids unique across parts."""
+    shuffled dataset: every observation once, episode ids unique across parts. With a side
+    ``view`` (a pixel env), the observations are frames drawn from the rows' ``q``, viewed as
+    stacks of ``frame_stack``."""
     first_id, ids = 0, []
     for p in parts:
         ids.append(p["episode"] + first_id)
         first_id += int(p["episode"][-1]) + 1
-    data = {k: np.concatenate([p[k] for p in parts]) for k in (*ROW_FIELDS, "links", "is_start")}
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     frames, obs_index, next_index = frames_once(data["obs"].astype(np.float32),
                                                 data["next_obs"].astype(np.float32), data["links"])
+    if view is not None:  # the same layout over the physics positions, then each drawn once
+        q_frames, q_obs_index, q_next_index = frames_once(data["q"].astype(np.float32),
+                                                          data["next_q"].astype(np.float32), data["links"])
+        frames, obs_index, next_index = render_frames(view, q_frames), q_obs_index, q_next_index
     perm = np.asarray(jax.random.permutation(shuffle_key, len(data["obs"])))
     return Transitions(
         frames=frames,
@@ -164,12 +188,15 @@ def episodes_to_transitions(parts: list[dict[str, np.ndarray]], action_spec, shu
         timeout=data["truncated"][perm].astype(bool),
         episode_id=np.concatenate(ids)[perm].astype(np.int64),
         start_index=obs_index[data["is_start"]],
+        frame_stack=frame_stack,
         **meta,
     )
 
 
 def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
-    env = ctx.env
+    # A pixel env: the behaviour policy sees states; the dataset holds the frames drawn from them.
+    pixel_env = ctx.env if getattr(ctx.env, "state_env", None) is not None else None
+    env = pixel_env.state_env if pixel_env is not None else ctx.env
     k_ppo, k_collect, k_eval, k_shuffle = jax.random.split(ctx.key, 4)
     ppo_cfg = params.ppo
     network = build_network(ppo_cfg, env, registry=getattr(ctx, "registry", None))
@@ -193,7 +220,7 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
 
     quota = math.ceil(params.transitions / len(checkpoints))
     _, round_steps = collection_plan(quota, env.max_steps)
-    collect_fn = jax.jit(lambda p, c, k: collect_more(env, policy, p, c, k, round_steps))
+    collect_fn = jax.jit(lambda p, c, k: collect_more(env, policy, p, c, k, round_steps, pixel_env is not None))
     eval_fn = jax.jit(lambda p, k: real_env_episodes(env, policy, p, k, BEHAVIOR_EVAL_EPISODES, False)[0])
     parts, behavior_returns = [], []
     # On slow physics collection is most of the stage (Brax HalfCheetah: minutes per checkpoint).
@@ -203,9 +230,12 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
                                       collect_fn=collect_fn))
         behavior_returns.append(float(np.mean(eval_fn(p, jax.random.fold_in(k_eval, i)))))
         progress(i, {"behavior_return": behavior_returns[-1], "behavior_transitions": len(parts[-1]["obs"])})
+    drawn = "" if pixel_env is None else f", drawn as {pixel_env.view.params.size}px frames by the side view"
     dataset = episodes_to_transitions(
-        parts, env.action_spec, k_shuffle, env_id=env.env_id, behavior_returns=behavior_returns,
-        source=f"curated: whole episodes of {len(checkpoints)} PPO checkpoints on {env.env_id}")
+        parts, env.action_spec, k_shuffle, view=None if pixel_env is None else pixel_env.view,
+        frame_stack=1 if pixel_env is None else pixel_env.frame_stack, env_id=env.env_id,
+        behavior_returns=behavior_returns,
+        source=f"curated: whole episodes of {len(checkpoints)} PPO checkpoints on {env.env_id}{drawn}")
     if params.save_to:
         dataset.save(params.save_to)
     return dataset

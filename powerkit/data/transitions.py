@@ -244,6 +244,7 @@ class Transitions:
                     behavior_returns=np.asarray(self.behavior_returns, np.float64),
                     **{k: getattr(self, k) for k in ARRAY_KEYS},
                     frame_prev=self.frame_prev,
+                    frame_stack=np.int64(self.frame_stack),
                 )
             os.chmod(tmp, new_file_mode())
             os.replace(tmp, path)
@@ -289,6 +290,7 @@ class Transitions:
                 action=_action_array(contents["action"]), reward=contents["reward"].astype(np.float32),
                 terminated=contents["terminated"].astype(bool), timeout=contents["timeout"].astype(bool),
                 frame_prev=contents["frame_prev"].astype(np.int64) if "frame_prev" in contents else None,
+                frame_stack=int(contents.get("frame_stack", 1)),
                 **meta,
             )
         except PowerkitError as exc:

@@ -48,7 +48,7 @@ class BraxEnv:
     def step(self, key: jax.Array, state: BraxEnvState, action: jax.Array):
         physics, t, terminated, truncated = self._advance(state, action)
         obs, next_state = _reset_where(terminated | truncated, self.reset(key), (physics.obs, BraxEnvState(physics, t)))
-        return obs, next_state, physics.reward, terminated, truncated, {"final_observation": physics.obs}
+        return obs, next_state, physics.reward, terminated, truncated, self._info(physics)
 
     def batch_step(self, keys: jax.Array, state: BraxEnvState, action: jax.Array):
         """``vmap(step)`` with the reset computed only in steps where some env's episode
@@ -60,7 +60,17 @@ class BraxEnv:
         stepped = (physics.obs, BraxEnvState(physics, t))
         obs, next_state = jax.lax.cond(
             jnp.any(done), lambda: _reset_where(done, jax.vmap(self.reset)(keys), stepped), lambda: stepped)
-        return obs, next_state, physics.reward, terminated, truncated, {"final_observation": physics.obs}
+        return obs, next_state, physics.reward, terminated, truncated, self._info(physics)
+
+    @staticmethod
+    def _info(physics) -> dict[str, jax.Array]:
+        # The generalized positions the step reached (before an auto-reset): what the side
+        # view draws the next observation from (envs/pixels.py).
+        return {"final_observation": physics.obs, "final_q": physics.pipeline_state.q}
+
+    def render_state(self, state: BraxEnvState) -> jax.Array:
+        """The generalized positions ``q`` of ``state`` (``[..., q_size]``), for the side view."""
+        return state.physics.pipeline_state.q
 
     def _advance(self, state: BraxEnvState, action: jax.Array):
         physics = self.env.step(state.physics, action)
@@ -87,7 +97,63 @@ def _reset_where(done: jax.Array, reset: tuple, stepped: tuple) -> tuple:
                         reset, stepped)
 
 
-def make_brax_env(params: BraxEnvParams, registry=None) -> BraxEnv:
+@dataclass(frozen=True)
+class PixelBraxEnv:
+    """A Brax env observed through the side view (``env.params.pixels``): observations are
+    the last ``frame_stack`` frames, uint8 ``[size, size, 3k]``. The physics is the state
+    env's, jitted; the frames are drawn on the host with OpenCV, so this env does not step
+    inside ``jit``: curation runs the behaviour policy on ``state_env`` (it sees states) and
+    draws each stored step's frame from its ``q`` afterwards."""
+
+    state_env: BraxEnv
+    view: Any  # envs.pixels.SideView
+    frame_stack: int
+    pixels: dict[str, Any]  # the params, for describe()
+
+    @property
+    def env_id(self) -> str:
+        return self.state_env.env_id
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        size = self.view.params.size
+        return (size, size, 3 * self.frame_stack)
+
+    @property
+    def action_spec(self) -> ActionSpec:
+        return self.state_env.action_spec
+
+    @property
+    def max_steps(self) -> int:
+        return self.state_env.max_steps
+
+    obs_scale = None
+
+    @property
+    def termination_fn(self) -> TerminationFn:
+        return lambda frames: jnp.zeros(jnp.shape(frames)[:-3], bool)  # pixel envs never terminate
+
+    def reset(self, key):
+        raise PowerkitError(
+            f"env: {self.env_id} on pixels is drawn on the host and does not step inside jit: evaluating "
+            "or training an agent on real frames (a host-side loop) is not built yet; `dataset: curated` "
+            "and `world_model: conv` work with it")
+
+    step = batch_step = reset
+
+    def observation_space(self, params=None):
+        from gymnax.environments import spaces
+
+        return spaces.Box(0, 255, self.obs_shape, jnp.uint8)
+
+    def action_space(self, params=None):
+        return self.state_env.action_space()
+
+    def describe(self) -> dict[str, Any]:
+        return {**self.state_env.describe(), "pixels": self.pixels, "cv2": version("opencv-python-headless")}
+
+
+def make_brax_env(params: BraxEnvParams, registry=None) -> BraxEnv | PixelBraxEnv:
     """Build the Brax env ``params.env_id`` on ``params.backend``; its termination rule comes
     from the ``termination`` component of the same name in ``registry``."""
     from brax import envs
@@ -100,8 +166,14 @@ def make_brax_env(params: BraxEnvParams, registry=None) -> BraxEnv:
     action_spec = ActionSpec(discrete=False, size=int(env.action_size), low=(-1.0,) * env.action_size,
                              high=(1.0,) * env.action_size)
     obs_shape = (int(env.observation_size),)
-    return BraxEnv(
+    state_env = BraxEnv(
         env_id=params.env_id, backend=params.backend, env=env, obs_shape=obs_shape, action_spec=action_spec,
         obs_scale=ObsScale((0.0,) * obs_shape[0], (1.0,) * obs_shape[0]), max_steps=params.episode_length,
         termination_fn=termination_for(params.env_id, registry),
     )
+    if params.pixels is None:
+        return state_env
+    from powerkit.envs.pixels import side_view
+
+    return PixelBraxEnv(state_env, side_view(env.sys, params.pixels, env_id=params.env_id),
+                        params.pixels.frame_stack, params.pixels.model_dump(mode="json"))
