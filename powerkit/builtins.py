@@ -81,6 +81,9 @@ def powerkit_register(registry) -> None:
                  description="Feed-forward actor-critic: two dense layers each for policy and value.")
     registry.add("network", "gru", params=NoParams, factory="powerkit.agents.ppo.networks:RecurrentActorCritic",
                  description="Recurrent actor-critic: dense, GRU (reset at episode starts), dense heads.")
+    registry.add("network", "conv_gru", params=NoParams,
+                 factory="powerkit.agents.ppo.networks:ConvRecurrentActorCritic",
+                 description="Recurrent actor-critic over frames: ARLBench's conv torso, then the GRU and heads.")
     registry.add(
         "agent", "ppo_rnn", params=RecurrentPPOParams,
         factory="powerkit.agents.ppo.agent:make_ppo_agent",

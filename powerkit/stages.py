@@ -390,10 +390,14 @@ def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
     space = real_env.observation_space()
     projection = ObservationProjection.for_env(real_env.env_id, space) if project else None
     if projection is not None and data_bounds_margin is not None:
+        if len(real_env.obs_shape) != 1:
+            raise PowerkitError("world_model.data_bounds_margin: a box per observation dimension is for vector "
+                                f"observations; {real_env.env_id}'s are frames {list(real_env.obs_shape)}")
         # The rows' own frames: a subsample shares the full dataset's frames, rows it left out included.
         seen = np.unique(np.concatenate([dataset.obs_index, dataset.next_index]))
         projection = projection.within_data(dataset.frames[seen], data_bounds_margin)
-    starts = dataset.start_obs if start_states == "episode_starts" else dataset.frames[np.unique(dataset.obs_index)]
+    # Observations as the rows see them (stacks of frames on a pixel env), uint8 pixels kept uint8.
+    starts = dataset.start_obs if start_states == "episode_starts" else dataset.observe(np.unique(dataset.obs_index))
     return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(starts)),
                          real_env.termination_fn, real_env.max_steps, space, real_env.action_space(),
                          projection=projection)

@@ -1,49 +1,36 @@
-"""`env: brax` with `pixels`: curation draws the behaviour policy's episodes as frames."""
+"""Pixels end to end: `env: brax` with `pixels` (frames drawn by the side view), curated
+frames, `world_model: conv`, a `conv_gru` agent trained in the models and evaluated on real
+frames by the host loop — experiments/tiny/cheetah_visual.yaml, run once for the module."""
 
-from types import SimpleNamespace
+import json
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-from powerkit.data.params import CuratedDatasetParams
 from powerkit.data.transitions import Transitions
 from powerkit.envs.brax_env import make_brax_env
 from powerkit.envs.params import BraxEnvParams
 from powerkit.errors import PowerkitError
 from powerkit.registry import load_registry
 
-
-@pytest.fixture(scope="module")
-def pixel_cheetah():
-    params = BraxEnvParams(env_id="halfcheetah", backend="spring", episode_length=24,
-                           pixels={"size": 32, "frame_stack": 2})
-    return make_brax_env(params, load_registry())
+TINY = Path(__file__).parents[1] / "experiments" / "tiny" / "cheetah_visual.yaml"
 
 
 @pytest.fixture(scope="module")
-def pixel_dataset(pixel_cheetah) -> Transitions:
-    from powerkit.data.curation import curate_dataset
+def visual_run(tmp_path_factory, stage_cache) -> Path:
+    from powerkit.manifest import load_manifest
+    from powerkit.pipeline import run_pipeline
 
-    # One checkpoint (the random policy): what is tested is the drawing, not the PPO.
-    params = CuratedDatasetParams(transitions=192, checkpoints=1,
-                                  ppo={"total_timesteps": 1024, "num_envs": 8, "num_steps": 16})
-    ctx = SimpleNamespace(env=pixel_cheetah, key=jax.random.PRNGKey(0), registry=load_registry(),
-                          progress_callback=lambda stage, total: (lambda *a, **k: None))
-    return curate_dataset(params, ctx)
+    return run_pipeline(load_manifest(TINY), out=tmp_path_factory.mktemp("runs") / "visual", show_progress=False,
+                        cache=stage_cache)
 
 
-def test_the_env_observes_stacks_of_frames_and_names_its_view(pixel_cheetah):
-    assert pixel_cheetah.obs_shape == (32, 32, 6)
-    assert pixel_cheetah.describe()["pixels"]["size"] == 32
-    with pytest.raises(PowerkitError, match="drawn on the host"):
-        pixel_cheetah.reset(jax.random.PRNGKey(0))
-
-
-def test_curated_episodes_are_stored_as_frames_each_once(pixel_dataset, tmp_path):
-    data = pixel_dataset
-    assert data.frames.dtype == np.uint8 and data.frames.shape[1:] == (32, 32, 3)
-    assert data.obs_shape == (32, 32, 6) and len(data) >= 192
+def test_curated_episodes_are_stored_as_frames_each_once(visual_run, tmp_path):
+    data = Transitions.load(visual_run / "dataset.npz")
+    assert data.frames.dtype == np.uint8 and data.frames.shape[1:] == (64, 64, 3)
+    assert data.frame_stack == 2 and data.obs_shape == (64, 64, 6) and len(data) >= 400
     episodes = len(np.unique(data.episode_id))
     assert len(data.frames) == len(data) + episodes  # each row's s, plus each episode's last s'
     batch = data.batch(np.arange(len(data)))
@@ -51,10 +38,39 @@ def test_curated_episodes_are_stored_as_frames_each_once(pixel_dataset, tmp_path
     starts = data.start_obs
     np.testing.assert_array_equal(starts[..., :3], starts[..., 3:])  # a reset repeats its frame
     assert (batch.next_obs[..., 3:] != batch.obs[..., 3:]).any(axis=(1, 2, 3)).mean() > 0.9  # frames move
-    back = Transitions.load(data.save(tmp_path / "pixels.npz"))
-    assert back.frame_stack == 2 and back.obs_shape == data.obs_shape
+    assert "side view" in data.source
+
+
+def test_the_conv_models_are_measured_in_pixels_beside_trivial_predictors(visual_run):
+    wm = json.loads((visual_run / "results.json").read_text())["world_models"]
+    assert len(wm["val_mse"]) == 2 and all(0 < m < 1 for m in wm["val_mse"])  # pixel MSE on [0, 1] frames
+    assert 0 < wm["val_copy_last_frame_mse"] < 1 and 0 < wm["val_mean_frame_mse"] < 1
+    assert wm["val_open_loop_error"]["horizons"][0] == 1
+
+
+def test_the_pixel_agent_is_evaluated_on_real_frames(visual_run):
+    r = json.loads((visual_run / "results.json").read_text())
+    assert r["physics"]["pixels"]["size"] == 64 and r["physics"]["backend"] == "spring"
+    assert r["eval"]["env"] == "halfcheetah" and r["eval"]["length_mean"] == 40  # never terminates
+    assert np.isfinite(r["eval"]["return_mean"]) and np.isfinite(r["eval"]["random_return_mean"])
+
+
+def test_a_pixel_env_does_not_step_inside_jit_and_says_how_it_steps():
+    env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="spring", pixels={"size": 32}), load_registry())
+    assert env.obs_shape == (32, 32, 9)
+    with pytest.raises(PowerkitError, match="drawn on the host"):
+        env.reset(jax.random.PRNGKey(0))
 
 
 def test_pixels_for_an_env_that_can_terminate_is_a_validation_error():
     with pytest.raises(ValueError, match="hopper can terminate"):
         BraxEnvParams(env_id="hopper", pixels={})
+
+
+def test_a_dense_network_on_frames_is_refused():
+    from powerkit.agents.ppo.networks import build_network
+    from powerkit.agents.ppo.params import RecurrentPPOParams
+
+    env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="spring", pixels={"size": 64}), load_registry())
+    with pytest.raises(PowerkitError, match="frames need network: conv_gru"):
+        build_network(RecurrentPPOParams(network="gru"), env, load_registry())

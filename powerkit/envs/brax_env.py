@@ -9,12 +9,14 @@ the auto-reset, returning the observation the step reached as ``final_observatio
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from importlib.metadata import version
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from powerkit.envs.base import TerminationFn
 from powerkit.envs.params import BraxEnvParams
@@ -135,11 +137,41 @@ class PixelBraxEnv:
 
     def reset(self, key):
         raise PowerkitError(
-            f"env: {self.env_id} on pixels is drawn on the host and does not step inside jit: evaluating "
-            "or training an agent on real frames (a host-side loop) is not built yet; `dataset: curated` "
-            "and `world_model: conv` work with it")
+            f"env: {self.env_id} on pixels is drawn on the host and does not step inside jit: it is "
+            "evaluated by a host loop (host_reset/host_step); training an agent on real frames (the "
+            "online baseline, the real-env learning curve: evaluate.curve_episodes) is not built yet")
 
     step = batch_step = reset
+
+    # --- host-side stepping: jitted physics, frames drawn with OpenCV between steps --------
+
+    @functools.cached_property
+    def _jitted(self):
+        env = self.state_env
+        return (jax.jit(jax.vmap(env.reset)), jax.jit(env.batch_step),
+                jax.jit(lambda state: env.render_state(state)))
+
+    def host_reset(self, keys: jax.Array) -> tuple[np.ndarray, tuple]:
+        """``(frames [N, size, size, 3k] uint8, state)`` of ``N`` envs just reset (a reset's
+        stack repeats its first frame)."""
+        reset, _, render_state = self._jitted
+        _, state = reset(keys)
+        frame = self.view.render(render_state(state))
+        stack = np.concatenate([frame] * self.frame_stack, axis=-1)
+        return stack, (state, stack)
+
+    def host_step(self, keys: jax.Array, state: tuple, action: jax.Array):
+        """gymnax's six values over ``N`` envs, with the frames drawn on the host; an env
+        whose episode ended starts its new stack afresh."""
+        _, step, render_state = self._jitted
+        physics, stack = state
+        _, physics, reward, terminated, truncated, info = step(keys, physics, action)
+        frame = self.view.render(render_state(physics))
+        done = np.asarray(terminated | truncated)
+        moved = np.concatenate([stack[..., 3:], frame], axis=-1)
+        fresh = np.concatenate([frame] * self.frame_stack, axis=-1)
+        stack = np.where(done[:, None, None, None], fresh, moved)
+        return stack, (physics, stack), reward, terminated, truncated, info
 
     def observation_space(self, params=None):
         from gymnax.environments import spaces

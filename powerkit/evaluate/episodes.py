@@ -6,6 +6,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from powerkit.agents.policy import Policy
 from powerkit.envs.base import batch_step
@@ -54,3 +55,42 @@ def real_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes
     """``run_episodes`` in a real env (an ``Env``: ``reset(key)``, ``step(key, state, action)``)."""
     return run_episodes(jax.vmap(env.reset), batch_step(env), env.action_spec, env.max_steps,
                         policy, params, key, episodes, deterministic)
+
+
+def host_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes: int, deterministic: bool,
+                      seeds: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``run_episodes`` for an env that steps on the host (``host_reset``/``host_step``: a
+    pixel env draws its frames between jitted physics steps): returns and lengths
+    ``[seeds, episodes]``. ``params`` are ``seeds`` agents stacked (unstacked when 1, or
+    None for a policy without params); every seed meets the same start states and keys, as
+    ``make_real_env_evaluator``'s seeds do. The loop stops when every episode has ended."""
+    k_reset, k_run = jax.random.split(key)
+    reset_keys = jnp.tile(jax.random.split(k_reset, episodes), (seeds, 1))
+    obs, state = env.host_reset(reset_keys)
+    step_keys = jax.random.split(k_run, env.max_steps)
+    if params is None:
+        def act(p, c, o, k):
+            action, c = policy.act(p, c, o[0], k, deterministic)
+            return action[None], c
+        carry = policy.initial_carry(episodes)
+    else:
+        stacked = params if seeds > 1 else jax.tree.map(lambda x: x[None], params)
+        act = jax.jit(jax.vmap(lambda p, c, o, k: policy.act(p, c, o, k, deterministic), (0, 0, 0, None)))
+        carry = jax.tree.map(lambda x: jnp.stack([x] * seeds), policy.initial_carry(episodes))
+        params = stacked
+    alive = np.ones((seeds, episodes))
+    ret, length = np.zeros((seeds, episodes)), np.zeros((seeds, episodes))
+    for i in range(env.max_steps):
+        if not alive.any():
+            break
+        k_act, k_env = jax.random.split(step_keys[i])
+        action, carry = act(params, carry, obs.reshape(seeds, episodes, *obs.shape[1:]), k_act)
+        action = env.action_spec.to_env(action.reshape(seeds * episodes, *action.shape[2:]))
+        obs, state, reward, terminated, truncated, _ = env.host_step(
+            jnp.tile(jax.random.split(k_env, episodes), (seeds, 1)), state, action)
+        reward = np.asarray(reward).reshape(seeds, episodes)
+        done = np.asarray(terminated | truncated).reshape(seeds, episodes)
+        ret += reward * alive
+        length += alive
+        alive = alive * (1.0 - done)
+    return ret, length

@@ -11,7 +11,7 @@ import numpy as np
 
 from powerkit.agents.policy import Policy, RandomPolicy, TrainedAgent
 from powerkit.errors import PowerkitError
-from powerkit.evaluate.episodes import real_env_episodes
+from powerkit.evaluate.episodes import host_env_episodes, real_env_episodes
 from powerkit.evaluate.params import RealEnvEvalParams
 
 
@@ -44,16 +44,25 @@ def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> di
     env = ctx.env
     k_eval = ctx.key
 
+    on_host = hasattr(env, "host_step")  # a pixel env: frames drawn between jitted physics steps
+
     def play(deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+        if on_host:
+            return host_env_episodes(env, agent.policy, agent.params, k_eval, params.episodes, deterministic,
+                                     agent.seeds)
         evaluate = make_real_env_evaluator(env, agent.policy, params.episodes, deterministic, agent.seeds)
         return tuple(np.asarray(x) for x in jax.device_get(evaluate(agent.params, k_eval)))
 
     # One key for all three: the same start states, so greedy, sampled and random pair up.
     returns, lengths = play(params.deterministic)
     sampled, sampled_lengths = (returns, lengths) if not params.deterministic else play(False)
-    rand = jax.jit(lambda key: real_env_episodes(env, RandomPolicy(env.action_spec), None, key,
-                                                 params.episodes, False))
-    random_returns, _ = jax.device_get(rand(k_eval))
+    if on_host:
+        random_returns = host_env_episodes(env, RandomPolicy(env.action_spec), None, k_eval, params.episodes,
+                                           False)[0][0]
+    else:
+        rand = jax.jit(lambda key: real_env_episodes(env, RandomPolicy(env.action_spec), None, key,
+                                                     params.episodes, False))
+        random_returns, _ = jax.device_get(rand(k_eval))
     for name, values in (("the agent's greedy", returns), ("the agent's sampled", sampled), ("a random", random_returns)):
         if not np.isfinite(values).all():
             raise PowerkitError(

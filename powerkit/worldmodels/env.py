@@ -75,7 +75,7 @@ class WorldModelEnv:
     def reset_to_member(self, key, member, params=None):
         params = self._params if params is None else params
         idx = jax.random.randint(key, (), 0, params.start_obs.shape[0])
-        obs = params.start_obs[idx]
+        obs = params.start_obs[idx].astype(jnp.float32)  # pixels stay uint8 in the start table
         return obs, WorldModelState(obs, jnp.asarray(member, jnp.int32), jnp.zeros((), jnp.int32))
 
     def reset(self, key, params=None):

@@ -117,7 +117,8 @@ class TrainedEnsemble:
     def measure(self, split: str, data: Transitions) -> None:
         """Add ``split``'s ``split_metrics`` of the kept params (e.g. ``test``: rows never trained
         on nor used to stop), normalised by the training split's variance."""
-        var = self.target_var if self.target_var is not None else target_variance(data)
+        pixels = len(self.member.obs_shape) == 3  # frames: pixel_metrics, no per-dimension variance
+        var = self.target_var if self.target_var is not None or pixels else target_variance(data)
         self.metrics[split] = split_metrics(self.member, self.params, data, var)
 
     def measure_open_loop(self, split: str, data: Transitions) -> None:
@@ -414,14 +415,18 @@ def train_members(
     return kept, history, rule.summary(step)
 
 
-def split_metrics(member: WorldModelMember, params: Any, data: Transitions, target_var: np.ndarray,
+def split_metrics(member: WorldModelMember, params: Any, data: Transitions, target_var: np.ndarray | None,
                   chunk: int = 8192) -> dict[str, Any]:
     """Errors of every member's ``apply`` on the whole of ``data``, in the env's own units.
 
     Per member: ``mse`` (mean over rows and the dimensions of [next_obs, reward]),
     ``half_mse`` (½·MSE: ``mean(optax.l2_loss)``, the paper prototype's convention),
     ``normalised_mse`` (each dimension's MSE over its variance on the training split, mean
-    over dimensions that vary), and both per dimension (vector observations)."""
+    over dimensions that vary), and both per dimension (vector observations). On frames,
+    ``pixel_metrics`` instead."""
+    if len(member.obs_shape) == 3:
+        return pixel_metrics(member, params, data)
+
     @jax.jit
     def sq_err_sums(params, batch):
         def one(p):
@@ -446,6 +451,38 @@ def split_metrics(member: WorldModelMember, params: Any, data: Transitions, targ
         out["mse_per_dim"] = per_dim.tolist()
         out["normalised_mse_per_dim"] = [[None if np.isnan(v) else float(v) for v in row] for row in normalised]
     return out
+
+
+def pixel_metrics(member: WorldModelMember, params: Any, data: Transitions, chunk: int = 512) -> dict[str, Any]:
+    """A frame model's errors on ``data`` beside two trivial predictors of the same frames:
+    per member the next frame's pixel MSE on [0, 1] frames (``mse``, Table 3's convention for
+    cheetah-run; ``half_mse`` its half) and the reward's MSE; ``copy_last_frame_mse`` (the
+    next frame is the last one) and ``mean_frame_mse`` (every next frame is the mean frame
+    of ``data``). A model that does not beat both has learned nothing about the motion."""
+    @jax.jit
+    def sums(params, batch):
+        def one(p):
+            next_obs, reward, _ = member.apply(p, batch.obs, batch.action)
+            frame_err = (next_obs[..., -3:] - batch.next_obs[..., -3:]) / 255.0
+            return jnp.stack([(frame_err**2).mean((1, 2, 3)).sum(), ((reward - batch.reward) ** 2).sum()])
+        return over_members(member, one)(params)
+
+    mean_frame = np.zeros(data.frames.shape[1:], np.float64)
+    for start in range(0, len(data), chunk):
+        mean_frame += data.observe(data.next_index[start:start + chunk])[..., -3:].sum(0) / len(data)
+    total, copy_last, to_mean = 0.0, 0.0, 0.0
+    for start in range(0, len(data), chunk):
+        batch = data.batch(np.arange(start, min(start + chunk, len(data))))
+        total = total + np.asarray(sums(params, Batch(jnp.asarray(batch.obs, jnp.float32), batch.action,
+                                                      batch.reward, jnp.asarray(batch.next_obs, jnp.float32))),
+                                   np.float64)
+        target = batch.next_obs[..., -3:].astype(np.float64) / 255.0
+        copy_last += ((batch.obs[..., -3:] / 255.0 - target) ** 2).mean((1, 2, 3)).sum()
+        to_mean += ((mean_frame / 255.0 - target) ** 2).mean((1, 2, 3)).sum()
+    n = len(data)
+    return {"transitions": n, "mse": (total[:, 0] / n).tolist(), "half_mse": (0.5 * total[:, 0] / n).tolist(),
+            "reward_mse": (total[:, 1] / n).tolist(), "copy_last_frame_mse": copy_last / n,
+            "mean_frame_mse": to_mean / n}
 
 
 OPEN_LOOP_HORIZONS = (1, 5, 10, 20, 50)
@@ -483,7 +520,8 @@ def open_loop_error(member: WorldModelMember, params: Any, data: Transitions,
     actions, feeding back its own predictions.
     Per member and horizon h: the median over episodes of the h-th predicted observation's
     squared error, per dimension over the observations' variance in ``data``, mean over
-    dimensions (0: exact; about 2: as far off as an unrelated state of the data). Horizons
+    dimensions (0: exact; about 2: as far off as an unrelated state of the data); on frames,
+    the newest frame's pixel MSE on [0, 1] frames. Horizons
     longer than every chained run are dropped; None when that leaves none. One-step errors
     say little about 1000-step rollouts: this does."""
     horizons = tuple(sorted(horizons))
@@ -493,10 +531,15 @@ def open_loop_error(member: WorldModelMember, params: Any, data: Transitions,
     if not horizons:
         return None
     rows = rows[np.sort(np.random.default_rng(seed).permutation(len(rows))[:episodes])]
-    start = jnp.asarray(data.frames[data.obs_index[rows[:, 0]]], jnp.float32)
+    start = jnp.asarray(data.observe(data.obs_index[rows[:, 0]]), jnp.float32)
     actions = jnp.asarray(np.swapaxes(data.action[rows], 0, 1))  # [H, E, ...]
-    truth = np.asarray(data.frames[data.next_index[rows]], np.float64)  # [E, H, *obs]
-    var = np.maximum(np.asarray(data.frames, np.float64).reshape(len(data.frames), -1).var(0), 1e-12)
+    truth = np.asarray(data.observe(data.next_index[rows]), np.float64)  # [E, H, *obs]
+    pixels = len(data.obs_shape) == 3
+    if pixels:  # frames: the newest frame's pixel MSE on [0, 1] (what the conv member's loss reports)
+        truth = truth[..., -3:] / 255.0
+        var = np.ones(1)
+    else:
+        var = np.maximum(np.asarray(data.frames, np.float64).reshape(len(data.frames), -1).var(0), 1e-12)
 
     @jax.jit
     def rollouts(params):
@@ -508,6 +551,8 @@ def open_loop_error(member: WorldModelMember, params: Any, data: Transitions,
         return over_members(member, one)(params)
 
     predicted = np.swapaxes(np.asarray(rollouts(params), np.float64), 1, 2)  # [M, E, H, *obs]
+    if pixels:
+        predicted = predicted[..., -3:] / 255.0
     sq = ((predicted - truth[None]) ** 2).reshape(*predicted.shape[:3], -1) / var
     with np.errstate(invalid="ignore", over="ignore"):
         err = np.where(np.isfinite(sq), sq, np.inf).mean(-1)  # [M, E, H]; a runaway state counts as inf
@@ -547,10 +592,11 @@ def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ens
     stacked, history, training = train_members(
         member, params, train_data, val_data, example, init_keys, data_keys,
         on_eval=ctx.progress_callback("world_model", params.max_steps))
-    var = target_variance(train_data)
+    # Per-dimension variances of vector targets; frames are measured in pixels (pixel_metrics).
+    var = target_variance(train_data) if len(member.obs_shape) == 1 else None
     metrics = {"train": split_metrics(member, stacked, train_data, var),
                "val": split_metrics(member, stacked, val_data, var)}
-    training["diverged"] = flag_diverged(metrics["val"]["normalised_mse"])
+    training["diverged"] = flag_diverged(metrics["val"].get("normalised_mse", metrics["val"]["mse"]))
     if any(training["diverged"]):
         warnings.warn(f"world_model: members {np.flatnonzero(training['diverged']).tolist()} diverged (validation "
                       f"loss above {DIVERGED_FACTOR:g}x the members' median); results.json flags them", stacklevel=2)

@@ -16,6 +16,7 @@ from flax.linen.initializers import constant, lecun_normal, orthogonal, zeros_in
 
 from powerkit.agents.ppo.gru import gru_scan
 from powerkit.envs.spaces import ActionSpec, ObsScale
+from powerkit.errors import PowerkitError
 
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu}
 
@@ -102,6 +103,36 @@ class RecurrentActorCritic(nn.Module):
         return jnp.zeros((batch, self.hidden_size))
 
 
+class ConvRecurrentActorCritic(nn.Module):
+    """The GRU actor-critic over frames: ARLBench's convolutional torso (Becktepe et al.,
+    2024: 32@8x8/4, 64@4x4/2, 64@3x3/1, a 512-unit layer) before the same GRU and heads.
+    Observations are ``[T, B, H, W, C]`` frames (stacked on C), 0..255 as the env draws them."""
+
+    action: ActionSpec
+    hidden_size: int = 128
+    activation: str = "tanh"
+    obs_scale: ObsScale | None = None  # unused: frames are scaled to [0, 1]
+
+    @nn.compact
+    def __call__(self, hidden, inputs):
+        obs, resets = inputs  # [T, B, H, W, C], [T, B]
+        lead = obs.shape[:2]
+        x = jnp.asarray(obs, jnp.float32).reshape(-1, *obs.shape[2:]) / 255.0
+        for features, kernel, stride in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
+            x = nn.relu(nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding="VALID",
+                                kernel_init=orthogonal(np.sqrt(2)))(x))
+        x = nn.relu(_dense(512)(x.reshape(x.shape[0], -1))).reshape(*lead, 512)
+        act = ACTIVATIONS[self.activation]
+        x = act(_dense(self.hidden_size)(x))
+        hidden, x = ScannedGRU(self.hidden_size)(hidden, (x, resets))
+        pi = _policy(self, self.action, act(_dense(self.hidden_size)(x)))
+        value = _dense(1, 1.0)(act(_dense(self.hidden_size)(x)))
+        return hidden, pi, jnp.squeeze(value, -1)
+
+    def initial_hidden(self, batch: int) -> jax.Array:
+        return jnp.zeros((batch, self.hidden_size))
+
+
 class FeedForwardActorCritic(nn.Module):
     action: ActionSpec
     hidden_size: int = 64
@@ -135,6 +166,11 @@ def build_network(cfg, env, registry=None) -> nn.Module:
         from powerkit.registry import get_registry
 
         registry = get_registry()
+    pixels = len(getattr(env, "obs_shape", ())) == 3
+    if pixels != (cfg.network == "conv_gru"):
+        raise PowerkitError(
+            f"agent.params.network: {cfg.network!r} on observations of shape {list(env.obs_shape)}: frames need "
+            "network: conv_gru, vectors a dense network (gru, mlp)")
     cls = registry.get("network", cfg.network).load()
     return cls(action=env.action_spec, hidden_size=cfg.hidden_size, activation=cfg.activation,
                obs_scale=env.obs_scale if cfg.normalize_obs else None)

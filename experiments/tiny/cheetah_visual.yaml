@@ -1,0 +1,55 @@
+# The visual pipeline at test size (tests/test_visual_pipeline.py): HalfCheetah drawn as
+# 64x64 frames (stacks of 2), a random behaviour policy's episodes, two small conv world
+# models, a conv GRU agent trained in them and evaluated on real frames. Nothing here
+# learns to run; it checks that every stage fits the next.
+name: tiny-cheetah-visual
+seed: 0
+
+env:
+  plugin: brax
+  params:
+    env_id: halfcheetah
+    backend: spring
+    episode_length: 40
+    pixels:
+      size: 64
+      frame_stack: 2
+
+dataset:
+  plugin: curated
+  params:
+    transitions: 400
+    checkpoints: 1
+
+world_model:
+  plugin: conv
+  ensemble:
+    members: 2
+  params:
+    encoder_channels: [8, 16, 16]
+    dynamics_hidden: [64]
+    decoder_channels: 8
+    reward_hidden: 32
+    batch_size: 16
+    lr: 1.0e-3
+    max_steps: 40
+    eval_every: 20
+
+sampler:
+  plugin: dr
+
+agent:
+  plugin: ppo_rnn
+  params:
+    network: conv_gru
+    hidden_size: 32
+    num_envs: 4
+    num_steps: 16
+    total_timesteps: 128
+    log_chunks: 1
+
+evaluate:
+  plugin: real_env
+  curve_episodes: 0
+  params:
+    episodes: 2
