@@ -6,7 +6,9 @@ one process:
 - training: one Adam step of every member on its own minibatch of 64x64 stacks (the
   training program's ``_step_all``), frames/s = M x batch / step time;
 - rollout: one imagined step of N envs spread over the members (each member predicts its
-  N/M envs' next stacks: encode, dynamics, decode), frames/s = N / step time.
+  N/M envs' next stacks: encode, dynamics, decode), frames/s = N / step time; and the
+  agent's case, each env in a uniformly random member: routed to the members
+  (``predict_routed``) vs each env gathering its member's weights (``predict_gathered``).
 
 Both decoders (``subpixel``, ``transposed``) at the CPU manifest's widths and at Table 6's.
 
@@ -33,7 +35,8 @@ from common import emit_summary, print_table
 from powerkit.data.transitions import Batch
 from powerkit.envs.spaces import ActionSpec
 from powerkit.worldmodels.conv import ConvMember
-from powerkit.worldmodels.member import init_ensemble, member_params, over_members
+from powerkit.worldmodels.member import init_ensemble, member_params, over_members, predict_gathered
+from powerkit.worldmodels.routing import group_capacity
 from powerkit.worldmodels.train import _step_all
 
 WIDTHS = {"cpu": ((16, 32, 64), (256,), 32), "paper": ((64, 128, 256), (256, 256), 64)}
@@ -93,6 +96,14 @@ def main() -> None:
                 envs = _batch(rng, (m, per))
                 roll_v = _median_time(lambda: predict(params, envs.obs, envs.action), args.repeats)
                 roll_m = _median_time(lambda: predict_map(params, envs.obs, envs.action), args.repeats)
+                # The agent's case: N envs each in a uniformly random member, routed to their members.
+                flat_obs = envs.obs.reshape(m * per, *SHAPE)
+                flat_act = envs.action.reshape(m * per, 6)
+                ids = jax.random.randint(jax.random.PRNGKey(m), (m * per,), 0, m)
+                routed = jax.jit(lambda p, i, o, a: mapped.predict_routed(p, i, o, a, group_capacity(m * per, m)))
+                gathered = jax.jit(lambda p, i, o, a: predict_gathered(member, p, i, o, a))
+                roll_r = _median_time(lambda: routed(params, ids, flat_obs, flat_act), args.repeats)
+                roll_g = _median_time(lambda: gathered(params, ids, flat_obs, flat_act), args.repeats)
                 members = [member_params(params, i) for i in range(m)]
                 roll_l = _median_time(lambda: [one_predict(members[i], envs.obs[i], envs.action[i])
                                                for i in range(m)], args.repeats)
@@ -100,13 +111,17 @@ def main() -> None:
                 roll_fv, roll_fm, roll_fl = (m * per / t for t in (roll_v, roll_m, roll_l))
                 rows.append([f"{width} {decoder}", str(m), f"{train_v:,.1f}", f"{train_m:,.1f}", f"{train_l:,.1f}",
                              f"{looped / vmapped:.2f}x", f"{looped / in_turn:.2f}x", f"{roll_fv:,.0f}",
-                             f"{roll_fm:,.0f}", f"{roll_fl:,.0f}", f"{roll_l / roll_v:.2f}x", f"{roll_l / roll_m:.2f}x"])
+                             f"{roll_fm:,.0f}", f"{roll_fl:,.0f}", f"{roll_l / roll_v:.2f}x", f"{roll_l / roll_m:.2f}x",
+                             f"{m * per / roll_r:,.0f}", f"{m * per / roll_g:,.0f}"])
                 summary[f"{width}/{decoder}/M{m}"] = {
                     "train_frames_per_s": {"vmap": round(train_v, 1), "in_turn": round(train_m, 1), "loop": round(train_l, 1)},
-                    "rollout_frames_per_s": {"vmap": round(roll_fv), "in_turn": round(roll_fm), "loop": round(roll_fl)}}
+                    "rollout_frames_per_s": {"vmap": round(roll_fv), "in_turn": round(roll_fm), "loop": round(roll_fl),
+                                             "random_members_routed": round(m * per / roll_r),
+                                             "random_members_gathered": round(m * per / roll_g)}}
     print_table(f"visual world model, 64x64x9 stacks, batch {args.batch} per member, {args.envs} envs",
                 ["widths / decoder", "M", "train frames/s: vmap", "in turn", "loop", "vmap ÷ loop",
-                 "in turn ÷ loop", "rollout frames/s: vmap", "in turn", "loop", "vmap ÷ loop", "in turn ÷ loop"], rows)
+                 "in turn ÷ loop", "rollout frames/s: vmap", "in turn", "loop", "vmap ÷ loop", "in turn ÷ loop",
+                 "random members: routed", "gathered"], rows)
     emit_summary(summary, args.json)
 
 

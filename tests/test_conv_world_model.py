@@ -126,3 +126,21 @@ def test_members_in_turn_compute_what_vmapped_members_do(rising_cheetah):
     b = jax.jit(over_members(in_turn, lambda p: in_turn.loss(p, batch)[0]))(params)
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5)
     assert a.shape == (3,) and len(set(np.asarray(a).round(6))) == 3  # each member its own init
+
+
+def test_envs_in_different_members_are_routed_to_their_member(rising_cheetah):
+    """Grouping envs by member (each member on its own group) predicts what each env's own
+    member does, on every path: all in one member, grouped, and overflowing to the gather."""
+    from powerkit.worldmodels.member import init_ensemble, predict_gathered
+    from powerkit.worldmodels.routing import group_capacity
+
+    batch = rising_cheetah.batch(np.arange(12))
+    member = dataclasses.replace(tiny(), member_axis="map")
+    params = init_ensemble(member, jax.random.split(jax.random.PRNGKey(0), 3), batch)
+    obs, action = jnp.asarray(batch.obs, jnp.float32), jnp.asarray(batch.action)
+    routed = jax.jit(lambda m: member.predict_routed(params, m, obs, action, group_capacity(12, 3)))
+    for members in ([0] * 12, [0, 1, 2] * 4, [2] * 11 + [0]):
+        m = jnp.asarray(members)
+        expected = predict_gathered(member, params, m, obs, action)
+        for got, want in zip(routed(m), expected):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-3)

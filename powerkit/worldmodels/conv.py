@@ -138,6 +138,12 @@ class ConvMember:
             next_obs, reward = next_obs[0], reward[0]
         return next_obs, reward, {}
 
+    def predict_routed(self, params: ConvParams, member, obs, action, capacity: int):
+        """Envs in different members, grouped by member (``routing.route_members``)."""
+        from powerkit.worldmodels.routing import route_members
+
+        return route_members(self, params, member, obs, action, capacity)
+
     def loss(self, params: ConvParams, batch: Batch):
         """Pixel MSE of the next frame on [0, 1] plus the normalised reward MSE (the
         objective), and the pixel MSE alone (what results.json reports)."""
