@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -94,8 +95,11 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
     seeds = ev.get("seed_return_means") or [ev["return_mean"]]
     sampled = ev.get("seed_return_means_sampled")
     sweep = dict(r.get("sweep") or {})
+    from powerkit.pictures import visual_pictures_of
+
     return {
         "run_dir": str(path.parent),
+        "pictures": [str(path.parent / p) for p in visual_pictures_of(r) if (path.parent / p).exists()],
         "name": r["name"],
         "seed": int(r.get("seed", 0)),
         "sweep": {k: v for k, v in sweep.items() if k not in _SHOWN_KEYS},
@@ -232,7 +236,9 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
     behavior = _behavior(entries)
     return {"runs": len(entries), "returns": returns, "world_models": world_models, "curves": curves,
             "behavior": behavior, "against_references": _against_references(returns, behavior),
-            "skipped": skipped, "warnings": warnings}
+            "skipped": skipped, "warnings": warnings,
+            "pictures": [{"name": e["name"], "env": e["env"], "sampler": e["sampler"], "sweep": e["sweep"],
+                          "files": e["pictures"]} for e in entries if e["pictures"]]}
 
 
 def _behavior(entries: list[dict]) -> dict[str, dict]:
@@ -449,6 +455,14 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
     for env, files in plots.items():
         for f in files:
             lines += ["", f"![{f}]({f})"]
+    if report.get("pictures"):
+        lines += ["", "## Pictures", "",
+                  "Visual runs: `open_loop.png`, real frames of an episode at 1, 5, 20 and 50 steps beside each "
+                  "member's frames predicted open loop on the same actions; `episode.gif`, one real-env evaluation "
+                  "episode."]
+        for run in report["pictures"]:
+            lines += ["", f"**{run['name']}** ({run['env']}, {run['sampler']})", ""]
+            lines += [f"![{Path(f).name}]({f})" for f in run["files"]]
     wms = report["world_models"]
     wm_swept = any(w.get("sweep") for w in wms)
     wm_drawn = len({w.get("seed", 0) for w in wms}) > 1
@@ -550,6 +564,8 @@ def write_report(dirs: Iterable[Path], out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     plots = _plots(report, out)
     report["plots"] = plots
+    for run in report.get("pictures", []):  # the run directories' own files, linked from the report
+        run["files"] = [os.path.relpath(f, out) for f in run["files"]]
     atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
     path = out / "report.md"
     atomic_write_text(path, render_markdown(report, plots))

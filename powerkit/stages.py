@@ -174,7 +174,7 @@ class DatasetStage(Stage):
 class WorldModelsStage(Stage):
     # 3: trained to convergence, episode split, per-split metrics; 4: a test split (rows left out)
     name, version = "world_models", 4
-    files = ("world_models.json", "ensemble.msgpack", "ensemble_holdout.msgpack")
+    files = ("world_models.json", "ensemble.msgpack", "ensemble_holdout.msgpack", "open_loop.png")
 
     def needed(self):
         return "world_models" in self.resolved.requires
@@ -192,6 +192,14 @@ class WorldModelsStage(Stage):
             # Below 100% the subsample keeps single rows, so its validation split has no episodes
             # to step open loop; the rows it left out still hold most of every episode.
             ensemble.measure_open_loop("test", data.left_out)
+        if len(ensemble.member.obs_shape) == 3:  # frames: a picture of what the members predict
+            from powerkit.pictures import open_loop_frames, write_open_loop_strip
+
+            shown = data.left_out if data.left_out is not None and len(data.left_out) else data.train
+            frames = open_loop_frames(ensemble.member, ensemble.params, shown)
+            if frames is not None:
+                write_open_loop_strip(ctx.run_dir / "open_loop.png", *frames)
+                ensemble.training["open_loop_picture"] = "open_loop.png"
         return ensemble
 
     def save(self, run_dir, ensemble):

@@ -74,3 +74,19 @@ def test_a_dense_network_on_frames_is_refused():
     env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="spring", pixels={"size": 64}), load_registry())
     with pytest.raises(PowerkitError, match="frames need network: conv_gru"):
         build_network(RecurrentPPOParams(network="gru"), env, load_registry())
+
+
+def test_a_visual_run_draws_its_pictures_and_the_report_shows_them(visual_run, tmp_path):
+    import cv2
+    from PIL import Image
+
+    from powerkit.report import write_report
+
+    r = json.loads((visual_run / "results.json").read_text())
+    strip = cv2.imread(str(visual_run / r["world_models"]["open_loop_picture"]))
+    # A label row, then the real frames and one row per member, each frame drawn at 2x.
+    assert strip.shape[0] == 14 + 3 * 128 and strip.shape[1] >= 28 + 128
+    gif = Image.open(visual_run / r["eval"]["episode_gif"])
+    assert gif.n_frames == 41 and gif.size == (128, 128)  # reset + 40 steps, never terminating
+    md = write_report([visual_run], tmp_path / "report").read_text()
+    assert "## Pictures" in md and "open_loop.png" in md and "episode.gif" in md

@@ -58,12 +58,14 @@ def real_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes
 
 
 def host_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes: int, deterministic: bool,
-                      seeds: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                      seeds: int = 1, record: bool = False):
     """``run_episodes`` for an env that steps on the host (``host_reset``/``host_step``: a
     pixel env draws its frames between jitted physics steps): returns and lengths
     ``[seeds, episodes]``. ``params`` are ``seeds`` agents stacked (unstacked when 1, or
     None for a policy without params); every seed meets the same start states and keys, as
-    ``make_real_env_evaluator``'s seeds do. The loop stops when every episode has ended."""
+    ``make_real_env_evaluator``'s seeds do. The loop stops when every episode has ended.
+    ``record``: also the newest frame of the first seed's first episode at every step until
+    it ended, ``[T + 1, h, w, 3]`` (a third value)."""
     k_reset, k_run = jax.random.split(key)
     reset_keys = jnp.tile(jax.random.split(k_reset, episodes), (seeds, 1))
     obs, state = env.host_reset(reset_keys)
@@ -80,6 +82,7 @@ def host_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes
         params = stacked
     alive = np.ones((seeds, episodes))
     ret, length = np.zeros((seeds, episodes)), np.zeros((seeds, episodes))
+    frames = [np.asarray(obs[0][..., -3:])] if record else None
     for i in range(env.max_steps):
         if not alive.any():
             break
@@ -92,5 +95,7 @@ def host_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes
         done = np.asarray(terminated | truncated).reshape(seeds, episodes)
         ret += reward * alive
         length += alive
+        if record and alive[0, 0]:
+            frames.append(np.asarray(obs[0][..., -3:]))  # after a reset this is the new episode's: stop
         alive = alive * (1.0 - done)
-    return ret, length
+    return (ret, length, np.stack(frames)) if record else (ret, length)

@@ -4,6 +4,7 @@ same start states."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Callable
 
 import jax
@@ -13,6 +14,8 @@ from powerkit.agents.policy import Policy, RandomPolicy, TrainedAgent
 from powerkit.errors import PowerkitError
 from powerkit.evaluate.episodes import host_env_episodes, real_env_episodes
 from powerkit.evaluate.params import RealEnvEvalParams
+
+EPISODE_GIF = "episode.gif"
 
 
 def make_real_env_evaluator(real_env, policy: Policy, episodes: int, deterministic: bool,
@@ -55,6 +58,17 @@ def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> di
 
     # One key for all three: the same start states, so greedy, sampled and random pair up.
     returns, lengths = play(params.deterministic)
+    picture = {}
+    run_dir = getattr(ctx, "run_dir", None)
+    if on_host and run_dir is not None and not (Path(run_dir) / EPISODE_GIF).exists():
+        # One real episode on real frames (the first seed's first, as evaluated), to watch.
+        from powerkit.pictures import write_gif
+
+        *_, frames = host_env_episodes(env, agent.policy, agent.params, k_eval, 1, params.deterministic,
+                                       agent.seeds, record=True)
+        write_gif(Path(run_dir) / EPISODE_GIF, frames)
+    if on_host and run_dir is not None and (Path(run_dir) / EPISODE_GIF).exists():
+        picture = {"episode_gif": EPISODE_GIF}
     sampled, sampled_lengths = (returns, lengths) if not params.deterministic else play(False)
     if on_host:
         random_returns = host_env_episodes(env, RandomPolicy(env.action_spec), None, k_eval, params.episodes,
@@ -71,6 +85,7 @@ def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> di
                 "env.params.backend). The trained agent is kept; run again to resume at evaluation.")
     seed_means, sampled_seed_means = returns.mean(1), sampled.mean(1)
     return {
+        **picture,
         "env": env.env_id,
         "episodes": params.episodes,
         "seeds": int(returns.shape[0]),
