@@ -25,7 +25,11 @@
 # 439 s (3 seeds), evaluate 125 s (a slower sitting: the first run took 933/277/151 s).
 # The failure is in the ~30 steps after a reset, where imagined episodes start: with
 # world_model.start_states=all evaluate.seeds=3 the IQM is 697.0 [-72.8, 2,075.6] (0.57x
-# the online PPO from random; seeds -72.8, 2,075.6, 88.2), still short of 0.8x.
+# the online PPO from random; seeds -72.8, 2,075.6, 88.2), still short of 0.8x. This manifest
+# starts there since; at 5 seeds (the study's headline cell, 2026-12-18, second sitting) the
+# IQM is 137.9 [-20.8, 1,399.1]: 0.27x the online PPO (seeds 2,043.7, -75.3, 88.2, 215.4,
+# 110.0; every one above random, one in five runs). Stages then, on shared cores: dataset
+# 2,285 s, world models 2,926 s, agent 1,211 s (5 seeds), evaluate 508 s.
 name: halfcheetah
 seed: 0
 

@@ -228,7 +228,8 @@ def test_start_states_all_resets_to_any_observation_of_the_dataset(envs):
     ensemble = SimpleNamespace(member=member, params={"scale": jnp.ones((1, 4)), "drift": jnp.zeros((1, 4))},
                                holdout_params=None)
     frames = np.arange(40, dtype=np.float32).reshape(10, 4) / 100
-    dataset = SimpleNamespace(start_obs=frames[:1], frames=frames, obs_index=np.array([0, 2, 4, 6, 8]))
+    dataset = SimpleNamespace(start_obs=frames[:1], frames=frames, obs_index=np.array([0, 2, 4, 6, 8]),
+                              observe=lambda idx: frames[idx])  # Transitions.observe: the rows' observations
 
     def reset_obs(env):
         keys = jax.random.split(jax.random.PRNGKey(0), 200)

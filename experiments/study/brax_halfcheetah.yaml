@@ -13,7 +13,10 @@
 # from random): the models lose the state in the ~30 steps after a reset (open-loop error),
 # where every imagined episode starts. Stages: ensembles 209 s (1%), 1,444 s (100%); agents
 # 404-439 s per cell; evaluation 113-125 s; the online cell's agent 2,192 s (shared);
-# dataset 2,173 s of wall time (669 s of it paused), cached since.
+# dataset 2,173 s of wall time (669 s of it paused), cached since. Since 2026-12-18 (second
+# sitting) imagined episodes start anywhere in the data and the headline cell has 5 seeds:
+# dr at 100% 137.9 [-20.8, 1,399.1], 0.27x the online PPO (docs/results.md); the sparse cells
+# stay below random.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
