@@ -92,15 +92,21 @@ class RecurrentActorCritic(nn.Module):
     def __call__(self, hidden, inputs):
         obs, resets = inputs  # [T, B, D], [T, B]
         obs = obs if self.obs_scale is None else self.obs_scale(obs)
-        act = ACTIVATIONS[self.activation]
-        x = act(_dense(self.hidden_size)(obs))
-        hidden, x = ScannedGRU(self.hidden_size)(hidden, (x, resets))
-        pi = _policy(self, self.action, act(_dense(self.hidden_size)(x)))
-        value = _dense(1, 1.0)(act(_dense(self.hidden_size)(x)))
-        return hidden, pi, jnp.squeeze(value, -1)
+        return _recurrent_heads(self, hidden, obs, resets)
 
     def initial_hidden(self, batch: int) -> jax.Array:
         return jnp.zeros((batch, self.hidden_size))
+
+
+def _recurrent_heads(module: nn.Module, hidden, x: jax.Array, resets: jax.Array):
+    """A dense layer, the GRU and the policy and value heads, inside ``module``'s compact
+    ``__call__`` (so the parameter names are the module's own, as before this was shared)."""
+    act = ACTIVATIONS[module.activation]
+    x = act(_dense(module.hidden_size)(x))
+    hidden, x = ScannedGRU(module.hidden_size)(hidden, (x, resets))
+    pi = _policy(module, module.action, act(_dense(module.hidden_size)(x)))
+    value = _dense(1, 1.0)(act(_dense(module.hidden_size)(x)))
+    return hidden, pi, jnp.squeeze(value, -1)
 
 
 class ConvRecurrentActorCritic(nn.Module):
@@ -122,12 +128,7 @@ class ConvRecurrentActorCritic(nn.Module):
             x = nn.relu(nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding="VALID",
                                 kernel_init=orthogonal(np.sqrt(2)))(x))
         x = nn.relu(_dense(512)(x.reshape(x.shape[0], -1))).reshape(*lead, 512)
-        act = ACTIVATIONS[self.activation]
-        x = act(_dense(self.hidden_size)(x))
-        hidden, x = ScannedGRU(self.hidden_size)(hidden, (x, resets))
-        pi = _policy(self, self.action, act(_dense(self.hidden_size)(x)))
-        value = _dense(1, 1.0)(act(_dense(self.hidden_size)(x)))
-        return hidden, pi, jnp.squeeze(value, -1)
+        return _recurrent_heads(self, hidden, x, resets)
 
     def initial_hidden(self, batch: int) -> jax.Array:
         return jnp.zeros((batch, self.hidden_size))
