@@ -39,7 +39,10 @@ from powerkit.worldmodels.member import init_ensemble, member_params, over_membe
 from powerkit.worldmodels.routing import group_capacity
 from powerkit.worldmodels.train import _step_all
 
-WIDTHS = {"cpu": ((16, 32, 64), (256,), 32), "paper": ((64, 128, 256), (256, 256), 64)}
+# (encoder channels, dynamics widths, decoder channels): experiments/cheetah_visual.yaml's
+# ("narrow"), the first CPU sizing ("cpu"), and Table 6's ("paper").
+WIDTHS = {"narrow": ((16, 32, 32), (256,), 16), "cpu": ((16, 32, 64), (256,), 32),
+          "paper": ((64, 128, 256), (256, 256), 64)}
 ACTION = ActionSpec(False, 6, (-1.0,) * 6, (1.0,) * 6)
 SHAPE = (64, 64, 9)  # three stacked 64x64 RGB frames
 

@@ -9,7 +9,7 @@ needing) a JAX start-up.
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, ValidationInfo
 
@@ -48,6 +48,16 @@ def _score_name(name: str, info: ValidationInfo) -> str:
 # A field naming a registered `score` component (PLR's, or a plugin sampler's):
 # ``score: ScoreName = Field("positive_value_loss", ...)``.
 ScoreName = Annotated[str, AfterValidator(_score_name)]
+
+
+# What a stage's params model says its component observes: a params class sets
+# ``observes: ClassVar[Observes]`` ("frames": pixels, "vectors": state vectors); an env's
+# params say which their env gives by ``frame_size`` (an int for frames, None for vectors).
+# `validate` reports stages that disagree (manifest.observation_problems).
+Observes = Literal["frames", "vectors"]
+# The built-in actor-critics over frames; every other built-in one takes vectors.
+FRAME_NETWORKS = ("conv_gru",)
+VECTOR_NETWORKS = ("mlp", "gru")
 
 
 def _network_name(name: str, info: ValidationInfo) -> str:

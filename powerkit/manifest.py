@@ -640,6 +640,7 @@ def validate_manifest(
                          for loc, message, anchor in _pydantic_problems(e, (stage, "params"), component.params)]
 
     warnings: list[tuple[Loc, str, str]] = []
+    problems += observation_problems(params, data)
     if manifest is not None:
         problems += [(loc, message, "value") for loc, message in manifest.cross_stage_problems()]
         if "agent" in components:
@@ -653,6 +654,46 @@ def validate_manifest(
         manifest=manifest, params=params, components=components, data=_plain(data), source=source,
         warnings=tuple(w.text for w in warning_records), warning_records=warning_records,
     )
+
+
+def observation_problems(params: Mapping[str, BaseModel], data: Mapping[str, Any]) -> list[tuple[Loc, str, str]]:
+    """Stages that disagree on what is observed: a world model or dataset over frames (its
+    params' ``observes``) on an env of state vectors, or the other way round, a frame size
+    the conv encoder and decoder cannot map, an actor-critic for the other kind."""
+    from powerkit.config import FRAME_NETWORKS, VECTOR_NETWORKS
+
+    env = params.get("env")
+    if env is None:
+        return []
+    frame_size = getattr(env, "frame_size", None)
+    env_sees = "vectors" if frame_size is None else f"{frame_size}x{frame_size} frames (env.params.pixels)"
+    env_name = (data.get("env") or {}).get("plugin", "env")
+    problems = []
+    for stage in ("dataset", "world_model"):
+        observes = getattr(params.get(stage), "observes", None)
+        name = (data.get(stage) or {}).get("plugin")
+        if observes == "frames" and frame_size is None:
+            fix = ("set env.params.pixels (a pixel view of the env)" if stage == "world_model"
+                   else "give the env a pixel view of the same size (env.params.pixels)")
+            problems.append(((stage, "plugin"), f"{stage} '{name}' is over frames, but env '{env_name}' observes "
+                             f"state vectors: {fix}, or use a {stage.replace('_', ' ')} over vectors", "value"))
+        elif observes == "vectors" and frame_size is not None and stage == "world_model":
+            problems.append(((stage, "plugin"), f"world_model '{name}' models state vectors, but the env observes "
+                             f"{env_sees}: use world_model: conv, or drop env.params.pixels", "value"))
+        divisor = getattr(params.get(stage), "frame_divisor", None)
+        if divisor and frame_size is not None and frame_size % divisor:
+            below, above = frame_size - frame_size % divisor, frame_size - frame_size % divisor + divisor
+            problems.append((("env", "params", "pixels", "size"),
+                             f"{frame_size} is not divisible by {divisor}: world_model '{name}' halves a frame "
+                             f"three times and upsamples by 4 and 2; use e.g. {below} or {above}", "value"))
+    network = getattr(params.get("agent"), "network", None)
+    if network in FRAME_NETWORKS and frame_size is None:
+        problems.append((("agent", "params", "network"), f"{network!r} is an actor-critic over frames, but the env "
+                         "observes state vectors: use network: gru (or mlp)", "value"))
+    elif network in VECTOR_NETWORKS and frame_size is not None:
+        problems.append((("agent", "params", "network"), f"{network!r} is an actor-critic over state vectors, but "
+                         f"the env observes {env_sees}: use network: {FRAME_NETWORKS[0]}", "value"))
+    return problems
 
 
 # Optional manifest sections, and what an agent must require to use each.

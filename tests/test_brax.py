@@ -149,6 +149,9 @@ def test_a_tiny_hopper_pipeline_runs_end_to_end(tmp_path_factory, stage_cache):
     assert len(r["world_models"]["val_mse"]) == 2 and np.isfinite(r["world_models"]["val_mse"]).all()
     # Evaluated in the real physics.
     assert r["eval"]["env"] == "hopper" and np.isfinite(r["eval"]["return_mean"])
+    # Brax's locomotion envs report the body's forward velocity; continuous actions get the
+    # zero-action reference beside the random one.
+    assert np.isfinite(r["eval"]["forward_velocity_mean"]) and np.isfinite(r["eval"]["zero_action_return_mean"])
 
 
 @pytest.mark.parametrize("env_id", ["hopper", "halfcheetah"])

@@ -144,3 +144,25 @@ def test_envs_in_different_members_are_routed_to_their_member(rising_cheetah):
         expected = predict_gathered(member, params, m, obs, action)
         for got, want in zip(routed(m), expected):
             np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-3)
+
+
+def test_an_ensemble_too_large_for_memory_is_refused_up_front_with_the_estimate(rising_cheetah, monkeypatch):
+    """The estimate is XLA's own for one training step (it grows with the batch), plus
+    frames kept on the device; above the free memory nothing is allocated or trained."""
+    import optax
+
+    from powerkit.worldmodels import train as train_module
+    from powerkit.worldmodels.train import fitting_example, training_step_bytes
+
+    member = tiny()
+    example = fitting_example(member, rising_cheetah)
+    assert example.obs.shape[0] == 2 and len(example.reward) == len(rising_cheetah)  # no stack per row
+    keys, data_keys = member_keys_for(jax.random.PRNGKey(0), 2)
+    tx = optax.adam(1e-3)
+    small, large = (training_step_bytes(member, tx, example, keys, b) for b in (4, 64))
+    assert 0 < small < large
+    monkeypatch.setattr(train_module, "available_memory_bytes", lambda: small // 2)
+    cfg = EnsembleTrainingParams(batch_size=4, feed="device")
+    with pytest.raises(PowerkitError, match=r"2 members at batch_size 4 need about .* GiB .*lower "
+                                            r"world_model.params.batch_size"):
+        train_members(member, cfg, rising_cheetah, rising_cheetah, example, keys, data_keys, fixed_steps=1)

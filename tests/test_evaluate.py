@@ -39,6 +39,8 @@ def test_greedy_and_sampled_returns_are_reported_apart(cartpole_env):
     assert np.asarray(ev["returns_sampled"]).shape == (1, 16)
     # A coin and the random policy are the same kind of play: close returns on the same starts.
     assert abs(ev["return_mean_sampled"] - ev["random_return_mean"]) < 15
+    # CartPole measures no forward velocity and its actions are discrete: no zero-action reference.
+    assert "forward_velocity_mean" not in ev and "zero_action_return_mean" not in ev
     # With deterministic: false the plain fields are the sampled evaluation too.
     sampled = evaluate_real_env(RealEnvEvalParams(episodes=16, deterministic=False), Ctx(cartpole_env), agent)
     assert sampled["return_mean"] == sampled["return_mean_sampled"] == ev["return_mean_sampled"]
@@ -56,7 +58,7 @@ def test_episodes_stop_at_the_last_episodes_end_with_the_fixed_length_loops_resu
         jax.debug.callback(lambda: calls.append(1))
         return jax.vmap(env.step)(keys, state, action)
 
-    returns, lengths = jax.jit(lambda k: run_episodes(jax.vmap(env.reset), counted_step, env.action_spec,
+    returns, lengths, _ = jax.jit(lambda k: run_episodes(jax.vmap(env.reset), counted_step, env.action_spec,
                                                       env.max_steps, policy, None, k, episodes, False))(key)
 
     def fixed_length(key):  # every env steps max_steps times, ended episodes masked

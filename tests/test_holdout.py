@@ -74,7 +74,7 @@ def test_holdout_rollout_returns_are_each_members_own_episode_returns():
     # Every single episode, not only the means: member m's episodes are m's own.
     for m, expected in [(0, 20.0), (1, 1.0)]:
         reset = jax.vmap(lambda k: env.reset_to_member(k, m))
-        episode_returns, lengths = run_episodes(reset, jax.vmap(env.step), env.action_spec, env.max_steps, policy,
+        episode_returns, lengths, _ = run_episodes(reset, jax.vmap(env.step), env.action_spec, env.max_steps, policy,
                                                 None, jax.random.PRNGKey(m), 3, True)
         np.testing.assert_allclose(episode_returns, expected)
         np.testing.assert_allclose(lengths, expected)

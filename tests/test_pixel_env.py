@@ -3,6 +3,7 @@ frames, `world_model: conv`, a `conv_gru` agent trained in the models and evalua
 frames by the host loop — experiments/tiny/cheetah_visual.yaml, run once for the module."""
 
 import json
+import re
 from pathlib import Path
 
 import jax
@@ -55,6 +56,22 @@ def test_the_pixel_agent_is_evaluated_on_real_frames(visual_run):
     assert np.isfinite(r["eval"]["return_mean"]) and np.isfinite(r["eval"]["random_return_mean"])
 
 
+def test_the_zero_action_reference_and_forward_velocity_are_measured_on_the_same_starts(visual_run):
+    """HalfCheetah's reward is forward velocity minus a control cost, so the zero-action
+    policy's return is its episode's summed forward velocity: the two are measured apart
+    (the reward by the env, the velocity from its x_velocity metric) and must agree."""
+    ev = json.loads((visual_run / "results.json").read_text())["eval"]
+    length = ev["length_mean"]
+    assert len(ev["zero_action_returns"]) == ev["episodes"]
+    np.testing.assert_allclose(ev["zero_action_return_mean"], ev["zero_action_forward_velocity_mean"] * length,
+                               rtol=1e-3, atol=1e-3)
+    assert ev["zero_action_return_mean"] > ev["random_return_mean"]  # no control cost
+    assert np.isfinite(ev["forward_velocity_mean"]) and len(ev["seed_forward_velocity_means"]) == ev["seeds"]
+    assert set(ev["forward_progress"]) == {"iqm_above_zero_action", "forward_velocity_positive"}
+    zero = ev["zero_action_aggregate"]["iqm"]
+    assert zero["ci_low"] <= zero["point"] <= zero["ci_high"]
+
+
 def test_a_pixel_env_does_not_step_inside_jit_and_says_how_it_steps():
     env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="spring", pixels={"size": 32}), load_registry())
     assert env.obs_shape == (32, 32, 9)
@@ -65,6 +82,29 @@ def test_a_pixel_env_does_not_step_inside_jit_and_says_how_it_steps():
 def test_pixels_for_an_env_that_can_terminate_is_a_validation_error():
     with pytest.raises(ValueError, match="hopper can terminate"):
         BraxEnvParams(env_id="hopper", pixels={})
+
+
+@pytest.mark.parametrize("manifest, overrides, path, message", [
+    ("cheetah_visual", ["world_model.plugin=mlp", "world_model.params=null"], "world_model.plugin",
+     "'mlp' models state vectors, but the env observes 64x64 frames"),
+    ("cheetah_visual", ["env.params.pixels.size=60"], "env.params.pixels.size", "60 is not divisible by 8.* 56 or 64"),
+    ("cheetah_visual", ["agent.params.network=gru"], "agent.params.network", "'gru' is an actor-critic over state"),
+    ("hopper", ["world_model.plugin=conv", "world_model.params=null"], "world_model.plugin",
+     "'conv' is over frames, but env 'brax' observes state vectors: set env.params.pixels"),
+    ("hopper", ["agent.params.network=conv_gru"], "agent.params.network", "'conv_gru' is an actor-critic over frames"),
+    ("hopper", ["dataset.plugin=vd4rl", "dataset.params=null", "dataset.params.path=."], "dataset.plugin",
+     "dataset 'vd4rl' is over frames, but env 'brax' observes state vectors"),
+])
+def test_stages_that_disagree_on_frames_or_vectors_are_validation_errors(manifest, overrides, path, message):
+    """Caught by `validate`, before a dataset is curated or a model trained."""
+    from powerkit.manifest import ManifestError, load_manifest
+
+    tiny = Path(__file__).parents[1] / "experiments" / "tiny" / f"{manifest}.yaml"
+    with pytest.raises(ManifestError) as e:
+        load_manifest(tiny, overrides=overrides)
+    errors = [p for p in e.value.records if p.severity == "error"]
+    assert [p.path for p in errors] == [path]
+    assert re.search(message, errors[0].message), errors[0].message
 
 
 def test_a_dense_network_on_frames_is_refused():

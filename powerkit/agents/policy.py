@@ -62,6 +62,23 @@ class RandomPolicy:
         return self.action.random(key, obs.shape[0]), carry
 
 
+class ZeroActionPolicy:
+    """Zero force on every actuator, always (continuous actions only): the do-nothing
+    reference of locomotion, whose return (≈ 0 on HalfCheetah) already beats a random
+    policy's control cost, so "moves forward" means beating it, not the random policy."""
+
+    def __init__(self, action: ActionSpec):
+        if action.discrete:
+            raise ValueError("a zero action is defined for continuous action spaces only")
+        self.action = action
+
+    def initial_carry(self, n: int) -> Carry:
+        return 0
+
+    def act(self, params, carry, obs, key, deterministic: bool = False):
+        return jnp.zeros((obs.shape[0], self.action.size)), carry
+
+
 @dataclass
 class TrainedAgent:
     """An agent stage's output: ``seeds`` trained agents behind one ``policy``.

@@ -219,15 +219,15 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     checkpoints = checkpoints[: params.checkpoints]
 
     quota = math.ceil(params.transitions / len(checkpoints))
-    _, round_steps = collection_plan(quota, env.max_steps)
+    _, round_steps = collection_plan(quota, env.max_steps, params.collect_envs)
     collect_fn = jax.jit(lambda p, c, k: collect_more(env, policy, p, c, k, round_steps, pixel_env is not None))
-    eval_fn = jax.jit(lambda p, k: real_env_episodes(env, policy, p, k, BEHAVIOR_EVAL_EPISODES, False)[0])
+    eval_fn = jax.jit(lambda p, k: real_env_episodes(env, policy, p, k, BEHAVIOR_EVAL_EPISODES, False).returns)
     parts, behavior_returns = [], []
     # On slow physics collection is most of the stage (Brax HalfCheetah: minutes per checkpoint).
     progress = ctx.progress_callback("dataset: collecting episodes", len(checkpoints))
     for i, p in enumerate(checkpoints):
         parts.append(collect_episodes(env, policy, p, jax.random.fold_in(k_collect, i), quota,
-                                      collect_fn=collect_fn))
+                                      num_envs=params.collect_envs, collect_fn=collect_fn))
         behavior_returns.append(float(np.mean(eval_fn(p, jax.random.fold_in(k_eval, i)))))
         progress(i, {"behavior_return": behavior_returns[-1], "behavior_transitions": len(parts[-1]["obs"])})
     drawn = "" if pixel_env is None else f", drawn as {pixel_env.view.params.size}px frames by the side view"

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 from pydantic import Field, field_validator
 
 from powerkit.agents.ppo.params import CurationPPOParams
-from powerkit.config import Params
+from powerkit.config import Observes, Params
 
 
 class DatasetParams(Params):
@@ -31,6 +32,11 @@ class CuratedDatasetParams(DatasetParams):
     checkpoints: int = Field(
         10, ge=1, description="Behaviour policies: the random init plus checkpoints along training."
     )
+    collect_envs: int = Field(
+        64, ge=1, description="Envs collecting episodes in parallel. Where a checkpoint's share holds fewer "
+        "full-length episodes than this, envs whose episodes run to the time limit need several rounds and "
+        "most of what they collect is dropped unfinished: set it to the share's full-length episodes "
+        "(HalfCheetah, 10,000 rows a checkpoint: 10 envs for one round of 1,000 steps).")
     ppo: CurationPPOParams = Field(CurationPPOParams(), description="The behaviour PPO (feed-forward).")
     save_to: str | None = Field(
         None, description="Also write the dataset to this .npz path, for reuse with `dataset: file`."
@@ -54,6 +60,8 @@ class FileDatasetParams(DatasetParams):
 
 class VD4RLDatasetParams(DatasetParams):
     """V-D4RL's pixel datasets (one .npz per episode, DreamerV2's layout), from a local folder."""
+
+    observes: ClassVar[Observes] = "frames"
 
     path: str = Field(..., description="The folder holding the episode .npz files, e.g. "
                       "vd4rl/main/cheetah_run/medium/64px (nothing is downloaded).")

@@ -17,6 +17,10 @@ from powerkit.envs.spaces import ActionSpec, ObsScale
 
 TerminationFn = Callable[[jax.Array], jax.Array]  # obs [..., *obs_shape] -> terminated [...]
 
+# The step-info key of the body's forward velocity (m/s), for envs that measure one (Brax's
+# locomotion envs: their ``x_velocity`` metric): evaluation reports each episode's mean.
+FORWARD_VELOCITY = "forward_velocity"
+
 
 class Env(Protocol):
     env_id: str
@@ -33,7 +37,8 @@ class Env(Protocol):
 
     def step(self, key: jax.Array, state: Any, action: jax.Array) -> tuple:
         """gymnax's six values: ``obs, state, reward, terminated, truncated, info`` with
-        auto-reset; ``info["final_observation"]`` is the observation the step reached."""
+        auto-reset; ``info["final_observation"]`` is the observation the step reached, and
+        ``info[FORWARD_VELOCITY]``, where the env has one, the body's forward velocity."""
 
     # Optional: ``batch_step(keys [N], state, action)``, the same as ``vmap(step)``, for an
     # env that can do a batch cheaper than its vmapped step (see ``batch_step`` below).

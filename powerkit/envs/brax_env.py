@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from powerkit.envs.base import TerminationFn
+from powerkit.envs.base import FORWARD_VELOCITY, TerminationFn
 from powerkit.envs.params import BraxEnvParams
 from powerkit.envs.spaces import ActionSpec, ObsScale
 from powerkit.envs.termination import termination_for
@@ -67,8 +67,12 @@ class BraxEnv:
     @staticmethod
     def _info(physics) -> dict[str, jax.Array]:
         # The generalized positions the step reached (before an auto-reset): what the side
-        # view draws the next observation from (envs/pixels.py).
-        return {"final_observation": physics.obs, "final_q": physics.pipeline_state.q}
+        # view draws the next observation from (envs/pixels.py); the body's forward velocity
+        # where the env measures it (Brax's locomotion envs: ``x_velocity``).
+        info = {"final_observation": physics.obs, "final_q": physics.pipeline_state.q}
+        if "x_velocity" in physics.metrics:
+            info[FORWARD_VELOCITY] = physics.metrics["x_velocity"]
+        return info
 
     def render_state(self, state: BraxEnvState) -> jax.Array:
         """The generalized positions ``q`` of ``state`` (``[..., q_size]``), for the side view."""

@@ -40,6 +40,11 @@ class BraxEnvParams(Params):
         None, description="Observe rendered frames instead of the state vector (envs/pixels.py: a side "
         "view drawn with OpenCV); the behaviour policy of `dataset: curated` still sees states.")
 
+    @property
+    def frame_size(self) -> int | None:
+        """The side of the square frames observed, or None on state vectors."""
+        return None if self.pixels is None else self.pixels.size
+
     @field_validator("env_id", "backend")
     @classmethod
     def _a_known_choice(cls, value: str, info: ValidationInfo) -> str:

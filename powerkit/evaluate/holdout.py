@@ -29,10 +29,9 @@ def make_holdout_evaluator(env: WorldModelEnv, policy: Policy, episodes: int) ->
     def in_member(agent_params, member, key):
         reset = jax.vmap(env.reset_to_member, (0, None, None))
         step = jax.vmap(env.step, (0, 0, 0, None))
-        returns, _ = run_episodes(lambda keys: reset(keys, member, params),
-                                  lambda keys, state, action: step(keys, state, action, params),
-                                  env.action_spec, env.max_steps, policy, agent_params, key, episodes, True)
-        return returns
+        return run_episodes(lambda keys: reset(keys, member, params),
+                            lambda keys, state, action: step(keys, state, action, params),
+                            env.action_spec, env.max_steps, policy, agent_params, key, episodes, True).returns
 
     def evaluate(agent_params, key):
         k = env.num_members

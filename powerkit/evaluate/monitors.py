@@ -34,7 +34,7 @@ class RealEnvCurve:
             self._evaluate = make_real_env_evaluator(self.env, policy, self.episodes, False, self.seeds)
         # Each chunk its own episodes: keyed by env steps, or by updates for an offline agent.
         step = summary.get("updates", summary["env_steps"])
-        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, step))[0])
+        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, step)).returns)
         summary["real_return_mean"] = float(returns.mean())
         if self.seeds > 1:
             summary["real_return_mean_per_seed"] = returns.mean(1).tolist()

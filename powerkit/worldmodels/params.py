@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from pydantic import Field, model_validator
 
-from powerkit.config import Params
+from powerkit.config import Observes, Params
 
 
 class EnsembleTrainingParams(Params):
@@ -20,6 +20,8 @@ class EnsembleTrainingParams(Params):
     that should not be what stops a member: results.json records, per member, the steps
     taken and whether patience or the cap stopped it.
     """
+
+    observes: ClassVar[Observes] = "vectors"
 
     lr: float = Field(1e-3, gt=0, description="Adam learning rate at the start (decayed by a cosine over max_steps).")
     lr_final_fraction: float = Field(
@@ -75,6 +77,10 @@ class MLPWorldModelParams(EnsembleTrainingParams):
 class ConvWorldModelParams(EnsembleTrainingParams):
     """A convolutional member over stacks of frames (paper Table 6; ``worldmodels/conv.py``):
     encoder, fully connected dynamics, a decoder to the next frame, a reward head."""
+
+    observes: ClassVar[Observes] = "frames"
+    # The encoder halves a frame three times and the decoder multiplies by 4 and 2.
+    frame_divisor: ClassVar[int] = 8
 
     encoder_channels: list[int] = Field(
         [64, 128, 256], min_length=3, max_length=3,

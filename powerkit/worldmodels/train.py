@@ -360,6 +360,61 @@ def make_segment(member: WorldModelMember, tx: optax.GradientTransformation, cfg
     return jax.jit(device_segment), epochs, epochs * n_batches
 
 
+def available_memory_bytes() -> int | None:
+    """Free memory of the default device: a GPU's allocator limit less what is in use, a
+    CPU's available RAM (Linux's MemAvailable); None where neither is known."""
+    stats = jax.devices()[0].memory_stats() or {}
+    if "bytes_limit" in stats:
+        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as f:
+            kib = next(line.split()[1] for line in f if line.startswith("MemAvailable:"))
+        return int(kib) * 1024
+    except (OSError, StopIteration):
+        return None
+
+
+def training_step_bytes(member: WorldModelMember, tx: optax.GradientTransformation, example: Batch,
+                        init_keys: jax.Array, batch_size: int) -> int:
+    """Memory one training step of every member takes, as XLA compiles it (arguments,
+    results and temporaries: activations kept for the backward pass), from shapes alone."""
+    params = jax.eval_shape(lambda k: init_ensemble(member, k, example), init_keys)
+    opt_state = jax.eval_shape(jax.vmap(tx.init), params)
+    m = int(init_keys.shape[0])
+
+    def minibatch(x):
+        x = np.asarray(x)
+        return jax.ShapeDtypeStruct((m, batch_size, *x.shape[1:]), x.dtype)
+
+    batch = jax.tree.map(minibatch, example)
+    stats = jax.jit(_step_all(member, tx)).lower(params, opt_state, batch).compile().memory_analysis()
+    if stats is None:
+        return 0
+    return int(stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+               - stats.alias_size_in_bytes)
+
+
+def refuse_too_large(member: WorldModelMember, tx: optax.GradientTransformation, example: Batch,
+                     init_keys: jax.Array, cfg: EnsembleTrainingParams, split_bytes: int) -> None:
+    """Refuse, before anything is allocated, an ensemble whose training step and
+    device-resident frames would not fit the device: an estimate now, not an out-of-memory
+    crash mid-epoch."""
+    free = available_memory_bytes()
+    if free is None:
+        return
+    step = training_step_bytes(member, tx, example, init_keys, cfg.batch_size)
+    need = step + split_bytes
+    if need > free:
+        gib = 2.0**30
+        raise PowerkitError(
+            f"world_model: {int(init_keys.shape[0])} members at batch_size {cfg.batch_size} need about "
+            f"{need / gib:.1f} GiB ({step / gib:.1f} GiB for one training step as XLA compiles it, "
+            f"{split_bytes / gib:.1f} GiB of frames on the device), more than the {free / gib:.1f} GiB free on "
+            f"{jax.devices()[0].platform}: lower world_model.params.batch_size or world_model.ensemble.members, "
+            "narrow the layers (encoder_channels, decoder_channels), or keep the frames in host memory "
+            "(world_model.params.feed: host). Nothing was trained; earlier stages are kept.")
+
+
 def train_members(
     member: WorldModelMember,
     cfg: EnsembleTrainingParams,
@@ -376,9 +431,12 @@ def train_members(
     Returns the kept params (stacked), the history of measurements, and per member the
     steps, the kept params' step and the stop reason (``StoppingRule.summary``)."""
     tx = optax.adam(lr_schedule(cfg))
+    host = feeds_from_host(member, cfg.feed, train_data)
+    if len(member.obs_shape) == 3:  # frames: the ensembles that can outgrow a device
+        resident = 0 if host else train_data.frames.nbytes + val_data.frames.nbytes
+        refuse_too_large(member, tx, example, init_keys, cfg, resident)
     params = init_ensemble(member, init_keys, example)
     opt_state = jax.vmap(tx.init)(params)
-    host = feeds_from_host(member, cfg.feed, train_data)
     if host:
         if getattr(member, "encode", None) is not None:
             raise PowerkitError("world_model.params.feed: host feeds raw rows, but this member trains on "
@@ -580,13 +638,24 @@ def flag_diverged(val_loss: list[float]) -> list[bool]:
     return (val > DIVERGED_FACTOR * np.median(val)).tolist()
 
 
+def fitting_example(member: WorldModelMember, data: Transitions) -> Batch:
+    """What members fit fixed statistics on at init: every row. Over frames, every row's
+    action and reward but two rows' stacks: a stack per row would copy each frame 2k times
+    (1.8 GB at 5e4 rows of three 64px frames), and a conv member's statistics are its
+    rewards' (``ConvMember.init``)."""
+    if len(member.obs_shape) != 3:
+        return data.batch(np.arange(len(data)))
+    few = data.batch(np.arange(min(2, len(data))))
+    return Batch(few.obs, np.asarray(data.action), np.asarray(data.reward), few.next_obs)
+
+
 def train_ensemble(member: WorldModelMember, params: EnsembleTrainingParams, ensemble, ctx,
                    dataset: Transitions) -> TrainedEnsemble:
     """An ensemble of ``ensemble.members`` members (plus ``ensemble.holdout`` hold-out ones)
     of ``member`` on ``dataset``."""
     k_split, k_members = jax.random.split(ctx.key)
     train_data, val_data = split_dataset(dataset, params.val_fraction, k_split)
-    example = train_data.batch(np.arange(len(train_data)))  # what members fit fixed statistics on
+    example = fitting_example(member, train_data)
     k_main, k_holdout = jax.random.split(k_members)
     init_keys, data_keys = member_keys_for(k_main, ensemble.members)
     stacked, history, training = train_members(

@@ -167,8 +167,10 @@ def build_network(cfg, env, registry=None) -> nn.Module:
         from powerkit.registry import get_registry
 
         registry = get_registry()
+    from powerkit.config import FRAME_NETWORKS
+
     pixels = len(getattr(env, "obs_shape", ())) == 3
-    if pixels != (cfg.network == "conv_gru"):
+    if pixels != (cfg.network in FRAME_NETWORKS):
         raise PowerkitError(
             f"agent.params.network: {cfg.network!r} on observations of shape {list(env.obs_shape)}: frames need "
             "network: conv_gru, vectors a dense network (gru, mlp)")
