@@ -55,7 +55,7 @@ world_model:
     reward_hidden: 128
     batch_size: 32
     lr: 5.0e-4
-    max_steps: 8000
+    max_steps: 4000
     eval_every: 1000
 
 sampler:
@@ -65,10 +65,15 @@ agent:
   plugin: ppo_rnn
   params:
     network: conv_gru
+    # The torso sees the newest frame (the GRU carries the motion) through narrower layers
+    # than ARLBench's: 5x the gradient's frames/s on this CPU (header).
+    frames_seen: newest
+    torso_channels: [16, 32, 32]
+    torso_dense: 256
     hidden_size: 128
     num_envs: 32
     num_steps: 64
-    update_epochs: 1
+    update_epochs: 4
     num_minibatches: 4
     lr: 1.0e-3
     ent_coef: 0.003
@@ -79,7 +84,8 @@ agent:
 evaluate:
   plugin: real_env
   seeds: 3
-  # The pixel env steps on the host: no real-env learning curve during training yet.
+  # The real-env learning curve (and the exploitation gap) plays real frames in the host
+  # loop after each chunk: off here, where every imagined step counts; set curve_episodes to have it.
   curve_episodes: 0
   params:
     episodes: 50

@@ -49,7 +49,7 @@ agent:
     hidden_size: 128
     num_envs: 32
     num_steps: 64
-    update_epochs: 1
+    update_epochs: 4
     num_minibatches: 4
     lr: 1.0e-3
     ent_coef: 0.003

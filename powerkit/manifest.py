@@ -693,6 +693,11 @@ def observation_problems(params: Mapping[str, BaseModel], data: Mapping[str, Any
     elif network in VECTOR_NETWORKS and frame_size is not None:
         problems.append((("agent", "params", "network"), f"{network!r} is an actor-critic over state vectors, but "
                          f"the env observes {env_sees}: use network: {FRAME_NETWORKS[0]}", "value"))
+    agent_set = getattr(params.get("agent"), "model_fields_set", set())
+    for key in ("frames_seen", "torso_channels", "torso_dense"):
+        if key in agent_set and frame_size is None:
+            problems.append((("agent", "params", key), "sets the actor-critic over frames, but the env observes "
+                             "state vectors: remove it", "value"))
     return problems
 
 

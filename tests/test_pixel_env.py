@@ -54,6 +54,10 @@ def test_the_pixel_agent_is_evaluated_on_real_frames(visual_run):
     assert r["physics"]["pixels"]["size"] == 64 and r["physics"]["backend"] == "spring"
     assert r["eval"]["env"] == "halfcheetah" and r["eval"]["length_mean"] == 40  # never terminates
     assert np.isfinite(r["eval"]["return_mean"]) and np.isfinite(r["eval"]["random_return_mean"])
+    # The real-env learning curve plays real frames through the host loop after each chunk.
+    curve = r["agent"]["curve"]
+    assert len(curve["real_return"]) == len(curve["in_model_return"]) >= 1
+    assert np.isfinite(curve["real_return"]).all()
 
 
 def test_the_zero_action_reference_and_forward_velocity_are_measured_on_the_same_starts(visual_run):

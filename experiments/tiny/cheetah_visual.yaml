@@ -50,6 +50,6 @@ agent:
 
 evaluate:
   plugin: real_env
-  curve_episodes: 0
+  curve_episodes: 1
   params:
     episodes: 2

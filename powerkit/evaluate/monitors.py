@@ -28,9 +28,14 @@ class RealEnvCurve:
         self._evaluate = None
 
     def __call__(self, summary: dict, params, policy) -> bool:
+        from powerkit.evaluate.episodes import host_env_episodes
         from powerkit.evaluate.real_env import make_real_env_evaluator
 
-        if self._evaluate is None:
+        if self._evaluate is None and hasattr(self.env, "host_step"):
+            # A pixel env draws its frames on the host: the host loop, between chunks.
+            self._evaluate = lambda p, key: host_env_episodes(self.env, policy, p, key, self.episodes, False,
+                                                              self.seeds)
+        elif self._evaluate is None:
             self._evaluate = make_real_env_evaluator(self.env, policy, self.episodes, False, self.seeds)
         # Each chunk its own episodes: keyed by env steps, or by updates for an offline agent.
         step = summary.get("updates", summary["env_steps"])

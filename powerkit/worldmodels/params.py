@@ -55,7 +55,8 @@ class EnsembleTrainingParams(Params):
         "auto", description="Where minibatches come from: device: the split's frames sit on the device "
         "and an evaluation interval is one program; host: frames stay in host memory and each minibatch "
         "is gathered there and sent (datasets larger than the device's memory, e.g. pixels); auto: host "
-        "when the frames exceed 1 GiB and the member has no encode step.",
+        "when the member has no encode step and the frames exceed 1 GiB or are pixels on a CPU (where "
+        "gathering stacks inside the program trained 6x slower).",
     )
 
     @model_validator(mode="before")

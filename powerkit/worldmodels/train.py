@@ -254,10 +254,15 @@ def make_host_eval(member: WorldModelMember, chunk: int = 4096) -> Callable:
 
 
 def feeds_from_host(member: WorldModelMember, feed: str, data: Transitions) -> bool:
-    """``host``: always; ``device``: never; ``auto``: when the frames exceed HOST_FEED_BYTES
-    (a member with ``encode`` trains on its encoded rows on the device)."""
+    """``host``: always; ``device``: never; ``auto``: when the frames exceed HOST_FEED_BYTES,
+    or are pixels on a CPU (a member with ``encode`` trains on its encoded rows on the device).
+
+    On XLA:CPU, gathering minibatches of stacks from a split's frames inside the jitted epoch
+    ran the conv members' training 6x slower than gathering them on the host (29 against 168
+    frames/s, 3 members at batch 32 on 50k HalfCheetah frames, 2026-12-18)."""
     if feed == "auto":
-        return getattr(member, "encode", None) is None and data.frames.nbytes > HOST_FEED_BYTES
+        pixels_on_cpu = len(member.obs_shape) == 3 and jax.default_backend() == "cpu"
+        return getattr(member, "encode", None) is None and (data.frames.nbytes > HOST_FEED_BYTES or pixels_on_cpu)
     return feed == "host"
 
 

@@ -118,16 +118,21 @@ class ConvRecurrentActorCritic(nn.Module):
     hidden_size: int = 128
     activation: str = "tanh"
     obs_scale: ObsScale | None = None  # unused: frames are scaled to [0, 1]
+    newest_frame_only: bool = False  # the torso sees the stack's last RGB frame, not all of it
+    torso_channels: tuple[int, int, int] = (32, 64, 64)
+    torso_dense: int = 512
 
     @nn.compact
     def __call__(self, hidden, inputs):
         obs, resets = inputs  # [T, B, H, W, C], [T, B]
+        if self.newest_frame_only:
+            obs = obs[..., -3:]
         lead = obs.shape[:2]
         x = jnp.asarray(obs, jnp.float32).reshape(-1, *obs.shape[2:]) / 255.0
-        for features, kernel, stride in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
+        for features, kernel, stride in zip(self.torso_channels, (8, 4, 3), (4, 2, 1)):
             x = nn.relu(nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding="VALID",
                                 kernel_init=orthogonal(np.sqrt(2)))(x))
-        x = nn.relu(_dense(512)(x.reshape(x.shape[0], -1))).reshape(*lead, 512)
+        x = nn.relu(_dense(self.torso_dense)(x.reshape(x.shape[0], -1))).reshape(*lead, self.torso_dense)
         return _recurrent_heads(self, hidden, x, resets)
 
     def initial_hidden(self, batch: int) -> jax.Array:
@@ -175,5 +180,7 @@ def build_network(cfg, env, registry=None) -> nn.Module:
             f"agent.params.network: {cfg.network!r} on observations of shape {list(env.obs_shape)}: frames need "
             "network: conv_gru, vectors a dense network (gru, mlp)")
     cls = registry.get("network", cfg.network).load()
+    frames = {"newest_frame_only": cfg.frames_seen == "newest", "torso_channels": tuple(cfg.torso_channels),
+              "torso_dense": cfg.torso_dense} if pixels else {}
     return cls(action=env.action_spec, hidden_size=cfg.hidden_size, activation=cfg.activation,
-               obs_scale=env.obs_scale if cfg.normalize_obs else None)
+               obs_scale=env.obs_scale if cfg.normalize_obs else None, **frames)
