@@ -55,7 +55,7 @@ world_model:
     reward_hidden: 128
     batch_size: 32
     lr: 5.0e-4
-    max_steps: 4000
+    max_steps: 3000
     eval_every: 1000
 
 sampler:
@@ -78,7 +78,7 @@ agent:
     lr: 1.0e-3
     ent_coef: 0.003
     max_grad_norm: 1.0
-    total_timesteps: 250000
+    total_timesteps: 200000
     log_chunks: 5
 
 evaluate:

@@ -96,6 +96,8 @@ def test_pixels_for_an_env_that_can_terminate_is_a_validation_error():
     ("hopper", ["world_model.plugin=conv", "world_model.params=null"], "world_model.plugin",
      "'conv' is over frames, but env 'brax' observes state vectors: set env.params.pixels"),
     ("hopper", ["agent.params.network=conv_gru"], "agent.params.network", "'conv_gru' is an actor-critic over frames"),
+    ("hopper", ["agent.params.frames_seen=newest"], "agent.params.frames_seen",
+     "sets the actor-critic over frames, but the env observes state vectors"),
     ("hopper", ["dataset.plugin=vd4rl", "dataset.params=null", "dataset.params.path=."], "dataset.plugin",
      "dataset 'vd4rl' is over frames, but env 'brax' observes state vectors"),
 ])
@@ -109,6 +111,33 @@ def test_stages_that_disagree_on_frames_or_vectors_are_validation_errors(manifes
     errors = [p for p in e.value.records if p.severity == "error"]
     assert [p.path for p in errors] == [path]
     assert re.search(message, errors[0].message), errors[0].message
+
+
+def test_a_torso_on_the_newest_frame_sees_nothing_of_the_older_ones():
+    """frames_seen: newest (with narrower torso layers): older frames of the stack do not
+    move the policy or the value; the newest does."""
+    import jax.numpy as jnp
+
+    from powerkit.agents.ppo.networks import build_network
+    from powerkit.agents.ppo.params import RecurrentPPOParams
+
+    env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="spring", pixels={"size": 64}), load_registry())
+    cfg = RecurrentPPOParams(network="conv_gru", frames_seen="newest", torso_channels=[8, 16, 16], torso_dense=32,
+                             hidden_size=16)
+    net = build_network(cfg, env, load_registry())
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.integers(0, 256, (1, 2, 64, 64, 9)), jnp.uint8)
+    resets, hidden = jnp.zeros((1, 2), bool), net.initial_hidden(2)
+    params = net.init(jax.random.PRNGKey(0), hidden, (obs, resets))
+    assert params["params"]["Conv_0"]["kernel"].shape == (8, 8, 3, 8)
+
+    def value(o):
+        return np.asarray(net.apply(params, hidden, (o, resets))[2])
+
+    older = obs.at[..., :6].set(jnp.asarray(rng.integers(0, 256, (1, 2, 64, 64, 6)), jnp.uint8))
+    newest = obs.at[..., 6:].set(jnp.asarray(rng.integers(0, 256, (1, 2, 64, 64, 3)), jnp.uint8))
+    np.testing.assert_array_equal(value(older), value(obs))
+    assert not np.allclose(value(newest), value(obs))
 
 
 def test_a_dense_network_on_frames_is_refused():
