@@ -180,7 +180,8 @@ def build_network(cfg, env, registry=None) -> nn.Module:
             f"agent.params.network: {cfg.network!r} on observations of shape {list(env.obs_shape)}: frames need "
             "network: conv_gru, vectors a dense network (gru, mlp)")
     cls = registry.get("network", cfg.network).load()
-    frames = {"newest_frame_only": cfg.frames_seen == "newest", "torso_channels": tuple(cfg.torso_channels),
-              "torso_dense": cfg.torso_dense} if pixels else {}
+    frames = {"newest_frame_only": getattr(cfg, "frames_seen", "stack") == "newest",
+              "torso_channels": tuple(getattr(cfg, "torso_channels", (32, 64, 64))),
+              "torso_dense": getattr(cfg, "torso_dense", 512)} if pixels else {}
     return cls(action=env.action_spec, hidden_size=cfg.hidden_size, activation=cfg.activation,
                obs_scale=env.obs_scale if cfg.normalize_obs else None, **frames)

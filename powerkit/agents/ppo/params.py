@@ -42,17 +42,6 @@ class PPOParams(Params):
         "mlp", description="The actor-critic: a registered `network` component (mlp: feed-forward; "
         "gru: recurrent, its hidden state reset at episode starts).",
     )
-    frames_seen: Literal["stack", "newest"] = Field(
-        "stack", description="On frames (network: conv_gru): the conv torso sees the env's whole stack "
-        "of frames, or only the newest frame (the GRU carries the motion between steps; the torso's "
-        "first layer then costs a third).",
-    )
-    torso_channels: list[int] = Field(
-        [32, 64, 64], min_length=3, max_length=3, description="On frames: the channels of the conv torso's "
-        "three layers (8x8/4, 4x4/2, 3x3/1; ARLBench's 32, 64, 64). A CPU may need narrower ones: the torso's "
-        "gradient is most of a pixel agent's cost there (docs/performance.md).")
-    torso_dense: int = Field(512, ge=1, description="On frames: the width of the layer after the conv torso "
-                             "(ARLBench's 512).")
     log_chunks: int = Field(
         20, ge=1, description="The jitted training program is run in this many chunks; "
         "the host logs and shows progress between them."
@@ -71,6 +60,19 @@ class RecurrentPPOParams(PPOParams):
     lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
     total_timesteps: int = Field(1_000_000, ge=1, description="Env steps (in the world models) over the whole run.")
     network: NetworkName = Field("gru", description="The actor-critic: a registered `network` component.")
+    # The conv actor-critic's own keys: here, not in PPOParams, so the curation PPO's params
+    # (part of every curated dataset's cache key) are unchanged by them.
+    frames_seen: Literal["stack", "newest"] = Field(
+        "stack", description="On frames (network: conv_gru): the conv torso sees the env's whole stack "
+        "of frames, or only the newest frame (the GRU carries the motion between steps; the torso's "
+        "first layer then costs a third).",
+    )
+    torso_channels: list[int] = Field(
+        [32, 64, 64], min_length=3, max_length=3, description="On frames: the channels of the conv torso's "
+        "three layers (8x8/4, 4x4/2, 3x3/1; ARLBench's 32, 64, 64). A CPU may need narrower ones: the torso's "
+        "gradient is most of a pixel agent's cost there (docs/performance.md).")
+    torso_dense: int = Field(512, ge=1, description="On frames: the width of the layer after the conv torso "
+                             "(ARLBench's 512).")
 
 
 class CurationPPOParams(PPOParams):
