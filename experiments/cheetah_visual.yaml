@@ -5,16 +5,21 @@
 # beside the zero-action and random policies). Writes open_loop.png (real frames beside each
 # member's open-loop frames) and episode.gif (one real evaluation episode).
 #
-# CPU-sized (2 cores): every size below was chosen by measurement on this CPU, 2026-12-18.
-# - Behaviour PPO: 1M steps (~1.6k steps/s here: ~11 min), five checkpoints; 10,000 frames of
-#   whole episodes from each (10 envs, one round of 1,000 steps: collect_envs).
+# CPU-sized (2 cores), chosen by measurement on this CPU, 2026-12-18 -- and NOT yet shown to
+# finish in 2 hours: the agent stage is still too slow here (below).
+# - Behaviour PPO: 1M steps, five checkpoints (returns -404.8 -> -221.0 -> 68.4 -> 8.3 ->
+#   148.7); 10,000 frames of whole episodes from each (10 envs, one round of 1,000 steps:
+#   collect_envs). Dataset stage 829 s with another run on the cores.
 # - World models: 3 members at narrow widths (encoder 16/32/32, dynamics 256, decoder 16;
-#   Table 6: 64/128/256, 256x2, 64): one training step of all three at batch 32 runs 639
-#   frames/s here against 353 at 16/32/64 and decoder 32 (benchmarks/visual_world_model.py,
-#   quiet machine), so 8,000 steps are ~20 minutes, ~6 epochs of the training split.
-# - Agent: ARLBench's conv torso is the cost here: its gradient runs 547 frames/s on stacks
-#   of three (1,081 on single frames), so each rollout is used for one epoch (4 minibatches),
-#   and each seed trains 250k imagined steps (~12 min per seed).
+#   Table 6: 64/128/256, 256x2, 64): 639 training frames/s at batch 32 against 353 at
+#   16/32/64 and decoder 32 (benchmarks/visual_world_model.py, quiet machine). 3 epochs
+#   (4,218 steps, the cap): validation pixel MSE 3.9-4.0e-3 against 4.7e-3 for copying the
+#   last frame and 7.6e-3 for the mean frame. Stage 1,283 s with two other jobs on the cores.
+# - Agent: the conv torso's gradient is the cost (547 frames/s for ARLBench's torso on stacks
+#   of three); newest frame and 16/32/32 + 256 run it 5.3x faster, which buys PPO's 4 epochs.
+#   Even so the first chunk (40k steps x 3 seeds) had not finished after 17 minutes with the
+#   test suite and another run on the cores, and the run was stopped there: at that rate
+#   3 x 200k steps would take over an hour (docs/results.md, "The visual world model").
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
