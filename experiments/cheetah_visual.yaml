@@ -18,8 +18,9 @@
 # - Agent: the conv torso's gradient is the cost (547 frames/s for ARLBench's torso on stacks
 #   of three); newest frame and 16/32/32 + 256 run it 5.3x faster, which buys PPO's 4 epochs.
 #   Even so the first chunk (40k steps x 3 seeds) had not finished after 17 minutes with the
-#   test suite and another run on the cores, and the run was stopped there: at that rate
-#   3 x 200k steps would take over an hour (docs/results.md, "The visual world model").
+#   test suite and another run on the cores, and the run was stopped there; alone on the
+#   cores the stage runs 46 imagined steps/s (10x below its parts: docs/performance.md), so
+#   3 x 200k steps take 3.6 hours. Fixing that is the next step (docs/results.md).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
