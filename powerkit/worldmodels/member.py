@@ -45,6 +45,11 @@ class WorldModelMember(Protocol):
     def to_json(self) -> dict: ...
 
 
+def over_frames(member: WorldModelMember) -> bool:
+    """Whether ``member`` models frames (``[H, W, C]`` observations), not state vectors."""
+    return len(member.obs_shape) == 3
+
+
 def init_ensemble(member: WorldModelMember, keys: jax.Array, example: Batch) -> Any:
     """One member per key, stacked along a leading axis (member ``i`` depends on ``keys[i]`` only).
 

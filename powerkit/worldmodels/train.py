@@ -20,7 +20,8 @@ import optax
 
 from powerkit.data.transitions import Batch, Transitions, stack_channels
 from powerkit.errors import PowerkitError
-from powerkit.worldmodels.member import WorldModelMember, example_batch, init_ensemble, num_members, over_members
+from powerkit.worldmodels.member import (WorldModelMember, example_batch, init_ensemble, num_members, over_frames,
+                                        over_members)
 from powerkit.worldmodels.params import EnsembleTrainingParams
 
 
@@ -117,7 +118,7 @@ class TrainedEnsemble:
     def measure(self, split: str, data: Transitions) -> None:
         """Add ``split``'s ``split_metrics`` of the kept params (e.g. ``test``: rows never trained
         on nor used to stop), normalised by the training split's variance."""
-        pixels = len(self.member.obs_shape) == 3  # frames: pixel_metrics, no per-dimension variance
+        pixels = over_frames(self.member)  # frames: pixel_metrics, no per-dimension variance
         var = self.target_var if self.target_var is not None or pixels else target_variance(data)
         self.metrics[split] = split_metrics(self.member, self.params, data, var)
 
@@ -261,7 +262,7 @@ def feeds_from_host(member: WorldModelMember, feed: str, data: Transitions) -> b
     ran the conv members' training 6x slower than gathering them on the host (29 against 168
     frames/s, 3 members at batch 32 on 50k HalfCheetah frames, 2026-12-18)."""
     if feed == "auto":
-        pixels_on_cpu = len(member.obs_shape) == 3 and jax.default_backend() == "cpu"
+        pixels_on_cpu = over_frames(member) and jax.default_backend() == "cpu"
         return getattr(member, "encode", None) is None and (data.frames.nbytes > HOST_FEED_BYTES or pixels_on_cpu)
     return feed == "host"
 
@@ -437,7 +438,7 @@ def train_members(
     steps, the kept params' step and the stop reason (``StoppingRule.summary``)."""
     tx = optax.adam(lr_schedule(cfg))
     host = feeds_from_host(member, cfg.feed, train_data)
-    if len(member.obs_shape) == 3:  # frames: the ensembles that can outgrow a device
+    if over_frames(member):  # frames: the ensembles that can outgrow a device
         resident = 0 if host else train_data.frames.nbytes + val_data.frames.nbytes
         refuse_too_large(member, tx, example, init_keys, cfg, resident)
     params = init_ensemble(member, init_keys, example)
@@ -487,7 +488,7 @@ def split_metrics(member: WorldModelMember, params: Any, data: Transitions, targ
     ``normalised_mse`` (each dimension's MSE over its variance on the training split, mean
     over dimensions that vary), and both per dimension (vector observations). On frames,
     ``pixel_metrics`` instead."""
-    if len(member.obs_shape) == 3:
+    if over_frames(member):
         return pixel_metrics(member, params, data)
 
     @jax.jit
@@ -648,7 +649,7 @@ def fitting_example(member: WorldModelMember, data: Transitions) -> Batch:
     action and reward but two rows' stacks: a stack per row would copy each frame 2k times
     (1.8 GB at 5e4 rows of three 64px frames), and a conv member's statistics are its
     rewards' (``ConvMember.init``)."""
-    if len(member.obs_shape) != 3:
+    if not over_frames(member):
         return data.batch(np.arange(len(data)))
     few = data.batch(np.arange(min(2, len(data))))
     return Batch(few.obs, np.asarray(data.action), np.asarray(data.reward), few.next_obs)
