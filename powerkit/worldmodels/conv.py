@@ -29,6 +29,7 @@ import numpy as np
 from powerkit.data.transitions import Batch
 from powerkit.envs.spaces import ActionSpec
 from powerkit.errors import PowerkitError
+from powerkit.layers import Conv
 from powerkit.worldmodels.mlp import STD_FLOOR, Normalizer
 
 ENCODER_STRIDES = 3  # three stride-2 convolutions: H/8
@@ -57,7 +58,7 @@ class ConvNet(nn.Module):
     def __call__(self, frames: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
         x = frames
         for c in self.encoder_channels:
-            x = nn.relu(nn.Conv(c, (3, 3), strides=(2, 2), padding="SAME")(x))
+            x = nn.relu(Conv(c, (3, 3), strides=(2, 2), padding="SAME")(x))
         h, w = x.shape[-3], x.shape[-2]
         z = jnp.concatenate([x.reshape(x.shape[0], -1), action], -1)
         for width in self.dynamics_hidden:
@@ -70,8 +71,8 @@ class ConvNet(nn.Module):
             y = nn.relu(nn.ConvTranspose(c, (2 * first, 2 * first), strides=(first, first), padding="SAME")(y))
             delta = nn.ConvTranspose(3, (2 * second, 2 * second), strides=(second, second), padding="SAME")(y)
         else:
-            y = nn.relu(_depth_to_space(nn.Conv(first * first * c, (3, 3), padding="SAME")(y), first))
-            delta = _depth_to_space(nn.Conv(second * second * 3, (3, 3), padding="SAME")(y), second)
+            y = nn.relu(_depth_to_space(Conv(first * first * c, (3, 3), padding="SAME")(y), first))
+            delta = _depth_to_space(Conv(second * second * 3, (3, 3), padding="SAME")(y), second)
         return delta, reward
 
 

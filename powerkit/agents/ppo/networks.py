@@ -17,6 +17,7 @@ from flax.linen.initializers import constant, lecun_normal, orthogonal, zeros_in
 from powerkit.agents.ppo.gru import gru_scan
 from powerkit.envs.spaces import ActionSpec, ObsScale
 from powerkit.errors import PowerkitError
+from powerkit.layers import Conv
 
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu}
 
@@ -130,8 +131,8 @@ class ConvRecurrentActorCritic(nn.Module):
         lead = obs.shape[:2]
         x = jnp.asarray(obs, jnp.float32).reshape(-1, *obs.shape[2:]) / 255.0
         for features, kernel, stride in zip(self.torso_channels, (8, 4, 3), (4, 2, 1)):
-            x = nn.relu(nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding="VALID",
-                                kernel_init=orthogonal(np.sqrt(2)))(x))
+            x = nn.relu(Conv(features, (kernel, kernel), strides=(stride, stride), padding="VALID",
+                             kernel_init=orthogonal(np.sqrt(2)))(x))
         x = nn.relu(_dense(self.torso_dense)(x.reshape(x.shape[0], -1))).reshape(*lead, self.torso_dense)
         return _recurrent_heads(self, hidden, x, resets)
 
