@@ -8,6 +8,7 @@ than in a program of its own (jax-ml/jax#12868; docs/performance.md). ``conv2d``
 same gradients as convolutions already in the canonical ``NHWC``/``HWIO`` layout, the
 transposes that put them there fenced by ``optimization_barrier`` so that XLA cannot fold
 them back into the convolution. Forward pass and values: the same ``lax`` convolution.
+On other backends ``Conv`` differentiates the plain convolution.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def _barrier(x: jax.Array) -> jax.Array:
 def conv2d(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: Padding) -> jax.Array:
     """``x [N, H, W, Ci]`` correlated with ``kernel [kh, kw, Ci, Co]`` (``lax``'s
     convolution), with explicit ``padding ((lo, hi), (lo, hi))``."""
-    return lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_DIMS)
+    return _plain_conv2d(x, kernel, strides, padding)
 
 
 def _conv2d_fwd(x, kernel, strides, padding):
@@ -66,6 +67,10 @@ def _conv2d_bwd(strides, padding, residuals, dy):
 conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
 
 
+def _plain_conv2d(x, kernel, strides, padding):
+    return lax.conv_general_dilated(x, kernel, strides, padding, dimension_numbers=_DIMS)
+
+
 class Conv(nn.Module):
     """``flax.linen.Conv`` for 2-D ``NHWC`` inputs (its parameter names, shapes and default
     initialisers, so saved params load either way), differentiated by ``conv2d``."""
@@ -88,5 +93,9 @@ class Conv(nn.Module):
         else:
             padding = self.padding
         lead = x.shape[:-3]
-        y = conv2d(x.reshape(-1, *x.shape[-3:]), kernel, strides, tuple(map(tuple, padding)))
+        padding = tuple(map(tuple, padding))
+        # Off a CPU the compiler picks the gradient's layouts itself (cuDNN): the fenced
+        # transposes would only add copies there.
+        conv = conv2d if jax.default_backend() == "cpu" else _plain_conv2d
+        y = conv(x.reshape(-1, *x.shape[-3:]), kernel, strides, padding)
         return (y + bias).reshape(*lead, *y.shape[1:])
