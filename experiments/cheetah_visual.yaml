@@ -5,22 +5,23 @@
 # beside the zero-action and random policies). Writes open_loop.png (real frames beside each
 # member's open-loop frames) and episode.gif (one real evaluation episode).
 #
-# CPU-sized (2 cores), chosen by measurement on this CPU, 2026-12-18 -- and NOT yet shown to
-# finish in 2 hours: the agent stage is still too slow here (below).
+# CPU-sized (2 cores), chosen by measurement on this CPU, 2026-12-18. In a fresh clone and venv
+# the whole run took 4,192 s (70 minutes; pip install 111 s before it), nothing else running:
+# dataset 935 s, world models 1,066 s, agent 1,741 s, evaluation 413 s (docs/results.md).
 # - Behaviour PPO: 1M steps, five checkpoints (returns -404.8 -> -221.0 -> 68.4 -> 8.3 ->
 #   148.7); 10,000 frames of whole episodes from each (10 envs, one round of 1,000 steps:
-#   collect_envs). Dataset stage 829 s with another run on the cores.
+#   collect_envs).
 # - World models: 3 members at narrow widths (encoder 16/32/32, dynamics 256, decoder 16;
 #   Table 6: 64/128/256, 256x2, 64): 639 training frames/s at batch 32 against 353 at
 #   16/32/64 and decoder 32 (benchmarks/visual_world_model.py, quiet machine). 3 epochs
 #   (4,218 steps, the cap): validation pixel MSE 3.9-4.0e-3 against 4.7e-3 for copying the
-#   last frame and 7.6e-3 for the mean frame. Stage 1,283 s with two other jobs on the cores.
+#   last frame and 7.6e-3 for the mean frame.
 # - Agent: the conv torso's gradient is the cost (547 frames/s for ARLBench's torso on stacks
 #   of three); newest frame and 16/32/32 + 256 run it 5.3x faster, which buys PPO's 4 epochs.
-#   Even so the first chunk (40k steps x 3 seeds) had not finished after 17 minutes with the
-#   test suite and another run on the cores, and the run was stopped there; alone on the
-#   cores the stage runs 46 imagined steps/s (10x below its parts: docs/performance.md), so
-#   3 x 200k steps take 3.6 hours. Fixing that is the next step (docs/results.md).
+#   The stage runs ~350 imagined steps/s (46 before powerkit.layers.Conv: XLA:CPU slowed the
+#   convolutions' gradients inside PPO's scans, benchmarks/conv_in_loops.py). Result: the
+#   agent moves forward (+0.11 m/s against the zero-action policy's +0.05) but its IQM return,
+#   -4.6 [-78.5, 75.5], does not beat the zero-action policy's 48.0: it pays the control cost.
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
