@@ -134,6 +134,12 @@ class EvaluateStage(StageSpec):
         8, ge=0, description="Real-env episodes per seed after every training chunk, for the "
         "learning curve and the exploitation gap in reports; 0 turns it off. Never used to select.",
     )
+    imagined_episodes: int = Field(
+        8, ge=0, description="After evaluation, whole imagined episodes per world-model member of the "
+        "evaluated agent, the random and (continuous actions) the zero-action policy, set beside their "
+        "real returns (results.json's eval.imagined): whether the members rank the policies as the "
+        "real env does. 0 turns it off. Never used to select.",
+    )
 
 
 class Manifest(BaseModel):

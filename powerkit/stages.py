@@ -263,10 +263,7 @@ class AgentStage(Stage):
 
             # An agent that steps in the ensemble without asking for a sampler gets DR.
             sampler = sampler if sampler is not None else make_dr(None)
-            env = model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=False,
-                            project=self.m.world_model.project_observations,
-                            data_bounds_margin=self.m.world_model.data_bounds_margin,
-                            start_states=self.m.world_model.start_states)
+            env = agent_model_env(self.m, ctx, art, holdout=False)
             return EnsembleBatchEnv(env, sampler, num_envs, routing=self.m.world_model.ensemble.routing)
         if "real_env" in self.resolved.requires:
             from powerkit.agents.ppo.batch_env import GymnaxBatchEnv
@@ -282,10 +279,7 @@ class AgentStage(Stage):
         if self.m.evaluate.curve_episodes:
             monitors.append(RealEnvCurve(ctx.env, self.m.evaluate.curve_episodes, self.m.evaluate.seeds, ctx.key))
         if ensemble is not None and ensemble.holdout_params is not None:
-            env = model_env(ctx.env, ensemble, art["dataset"].train, holdout=True,
-                            project=self.m.world_model.project_observations,
-                            data_bounds_margin=self.m.world_model.data_bounds_margin,
-                            start_states=self.m.world_model.start_states)
+            env = agent_model_env(self.m, ctx, art, holdout=True)
             monitors.append(HoldoutMonitor(env, self.m.agent.early_stopping, ctx.run_dir, ctx.logger, ctx.key))
         return monitors
 
@@ -371,6 +365,15 @@ class EvaluateStage(Stage):
             if "return_mean_sampled" in last:
                 evaluation["last_checkpoint_return_mean_sampled"] = last["return_mean_sampled"]
             evaluation["last_checkpoint_step"] = trained.env_steps
+        episodes = self.m.evaluate.imagined_episodes
+        if episodes and "world_models" in art and "dataset" in art:
+            from powerkit.evaluate.imagined import imagined_references
+
+            # The evaluated params in the members the agent trained in, beside the real returns.
+            evaluated = selected if agent.holdout is not None else trained
+            evaluation["imagined"] = imagined_references(
+                agent_model_env(self.m, ctx, art, holdout=False), evaluated, ctx.key, episodes,
+                bool(evaluation.get("deterministic", True)), evaluation)
         logged = ("return_mean", "return_mean_sampled", "random_return_mean")
         ctx.logger.log("evaluate", trained.env_steps, {k: evaluation[k] for k in logged if k in evaluation})
         return evaluation
@@ -380,6 +383,13 @@ class EvaluateStage(Stage):
 
 
 STAGES: tuple[type[Stage], ...] = (DatasetStage, WorldModelsStage, AgentStage, EvaluateStage)
+
+
+def agent_model_env(m, ctx, art, holdout: bool):
+    """The ensemble's (or its hold-out members') env as the manifest ``m`` has the agent see it."""
+    return model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=holdout,
+                     project=m.world_model.project_observations, data_bounds_margin=m.world_model.data_bounds_margin,
+                     start_states=m.world_model.start_states)
 
 
 def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,

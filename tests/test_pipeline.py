@@ -73,6 +73,11 @@ def test_agent_trained_only_in_world_models_beats_random_in_the_real_env(tiny_ru
     assert ev["random_return_mean"] < 40
     assert ev["return_mean"] >= 100, ev
     assert ev["return_mean"] >= 3 * ev["random_return_mean"]
+    # The members imagine the trained agent outlasting the random policy, as the real env has it
+    # (tiny: 4 members x 8 whole episodes; measured 500 vs 16-22).
+    imagined = ev["imagined"]
+    assert np.shape(imagined["agent"]) == (1, imagined["members"]) and "zero_action" not in imagined
+    assert min(imagined["agent"][0]) > 2 * max(imagined["random"]), imagined
 
 
 def test_a_crashed_run_resumes_and_matches_an_uninterrupted_one(tiny_run, tmp_path, monkeypatch):

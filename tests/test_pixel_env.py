@@ -74,6 +74,13 @@ def test_the_zero_action_reference_and_forward_velocity_are_measured_on_the_same
     assert set(ev["forward_progress"]) == {"iqm_above_zero_action", "forward_velocity_positive"}
     zero = ev["zero_action_aggregate"]["iqm"]
     assert zero["ci_low"] <= zero["point"] <= zero["ci_high"]
+    # The same references in each member's imagined frames, beside their real returns.
+    imagined, members = ev["imagined"], json.loads((visual_run / "results.json").read_text())["world_models"]["members"]
+    assert imagined["members"] == members and np.shape(imagined["agent"]) == (ev["seeds"], members)
+    assert len(imagined["zero_action"]) == len(imagined["random"]) == members
+    assert np.isfinite(imagined["agent"]).all() and np.isfinite(imagined["zero_action"]).all()
+    assert imagined["real"]["zero_action"] == ev["zero_action_return_mean"]
+    assert len(imagined["orders_zero_action_and_random_as_real"]) == members
 
 
 def test_a_pixel_env_does_not_step_inside_jit_and_says_how_it_steps():

@@ -1,0 +1,79 @@
+"""What the world models think of the policies the real env ranks: whole imagined episodes.
+
+The exploitation gap compares the agent's in-model and real returns; it cannot say whether
+the models could have taught anything. This does: each member plays full-length imagined
+episodes of the reference policies (zero action, random) and of the trained agent, from the
+start states the agent trained from, and the same policies' real returns are set beside
+them. A member that gives the random policy a higher return than the zero-action policy,
+while the real env charges the random one its control cost, has a reward signal the agent
+cannot learn the task from, however long it trains — the failure mode of pixel models whose
+open-loop frames drift within tens of steps (docs/results.md, cheetah-visual).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from powerkit.agents.policy import Policy, RandomPolicy, ZeroActionPolicy
+from powerkit.evaluate.episodes import run_episodes
+from powerkit.worldmodels.env import WorldModelEnv
+
+
+def make_member_episodes(env: WorldModelEnv, policy: Policy, episodes: int, deterministic: bool):
+    """Jitted ``(policy_params, member_params, key) -> [episodes]`` returns of whole episodes
+    in one member: ``member_params`` is the env's params with the ensemble cut to that member
+    (``[1, ...]`` leaves), so every env steps through the member's own weights as one batch
+    (``step_batch`` routes them; on a CPU a conv member's weights gathered per env run several
+    times slower)."""
+
+    def play(policy_params, member_params, key):
+        reset = jax.vmap(env.reset_to_member, (0, None, None))
+        return run_episodes(lambda keys: reset(keys, 0, member_params),
+                            lambda keys, state, action: env.step_batch(keys, state, action, member_params,
+                                                                       capacity=episodes),
+                            env.action_spec, env.max_steps, policy, policy_params, key, episodes,
+                            deterministic).returns
+
+    return jax.jit(play)
+
+
+def imagined_returns(env: WorldModelEnv, policy: Policy, policy_params: Any, key: jax.Array, episodes: int,
+                     deterministic: bool) -> np.ndarray:
+    """``[K]``: the mean return of ``episodes`` whole imagined episodes in each of the env's K
+    members (one compiled program, the members one after another)."""
+    play = make_member_episodes(env, policy, episodes, deterministic)
+    params = env.default_params
+    out = []
+    for m, k in enumerate(jax.random.split(key, env.num_members)):
+        one = params._replace(ensemble=jax.tree.map(lambda p: jnp.asarray(p)[m:m + 1], params.ensemble))
+        out.append(float(np.mean(np.asarray(play(policy_params, one, k)))))
+    return np.asarray(out)
+
+
+def imagined_references(env: WorldModelEnv, agent, key: jax.Array, episodes: int, deterministic: bool,
+                        real: dict[str, Any]) -> dict[str, Any]:
+    """results.json's ``imagined`` section: per member, the imagined return of the agent (each
+    seed), the random policy and (continuous actions) the zero-action policy, beside their
+    real returns from ``real`` (the evaluate plugin's ``seed_return_means``,
+    ``random_return_mean``, ``zero_action_return_mean``), and per member whether it orders the
+    references as the real env does. All on the same key: the same start states."""
+    out: dict[str, Any] = {"episodes": episodes, "members": env.num_members}
+    agent_runs = [imagined_returns(env, agent.policy, agent.seed_params(s), key, episodes, deterministic)
+                  for s in range(agent.seeds)]
+    out["agent"] = np.stack(agent_runs).tolist()  # [seeds, K]
+    out["random"] = imagined_returns(env, RandomPolicy(env.action_spec), None, key, episodes, False).tolist()
+    real_out = {"agent": real.get("seed_return_means"), "random": real.get("random_return_mean")}
+    if not env.action_spec.discrete:
+        out["zero_action"] = imagined_returns(env, ZeroActionPolicy(env.action_spec), None, key, episodes,
+                                              True).tolist()
+        real_out["zero_action"] = real.get("zero_action_return_mean")
+        if real_out["zero_action"] is not None and real_out["random"] is not None:
+            real_order = real_out["zero_action"] > real_out["random"]
+            out["orders_zero_action_and_random_as_real"] = [
+                bool((z > r) == real_order) for z, r in zip(out["zero_action"], out["random"])]
+    out["real"] = real_out
+    return out
