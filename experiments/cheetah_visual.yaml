@@ -73,7 +73,9 @@ agent:
   params:
     network: conv_gru
     # The torso sees the newest frame (the GRU carries the motion) through narrower layers
-    # than ARLBench's: 5x the gradient's frames/s on this CPU (header).
+    # than ARLBench's: 5x the gradient's frames/s on this CPU (header). The stack at ~equal
+    # cost (81,920 steps): IQM 23.8 [-14.0, 52.3] at the zero-action policy's speed (+0.06 m/s);
+    # neither separates from standing still (docs/performance.md).
     frames_seen: newest
     torso_channels: [16, 32, 32]
     torso_dense: 256
