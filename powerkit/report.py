@@ -14,6 +14,9 @@ also aggregated on its own. Sections:
   why training stopped, per ratio (Table 3);
 - the exploitation gap: in-model return minus real-env return during training, a single
   model (``wm``) against the ensemble samplers (Fig. 3);
+- imagined whole episodes: each run's agent, zero-action and random policies' returns in each
+  member beside their real returns (``eval.imagined``), and how many members rank the
+  references as the real env does;
 - against the references: an agent trained online in the real env (``ppo_online``: no
   dataset, no ratio) is a row of its own and a horizontal line in the return-vs-ratio plot,
   and every POWER row's IQM is scored against it and against the curated data's behaviour
@@ -126,6 +129,7 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
         "curve": agent.get("curve", {}),
         "exploitation_gap": _gap(agent.get("curve", {})),
         "aggregate": ev.get("aggregate"),
+        "imagined": ev.get("imagined"),  # newer results.json, runs with world models
     }
 
 
@@ -238,7 +242,22 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
             "behavior": behavior, "against_references": _against_references(returns, behavior),
             "skipped": skipped, "warnings": warnings,
             "pictures": [{"name": e["name"], "env": e["env"], "sampler": e["sampler"], "sweep": e["sweep"],
-                          "files": e["pictures"]} for e in entries if e["pictures"]]}
+                          "files": e["pictures"]} for e in entries if e["pictures"]],
+            "imagined": [_imagined_rows(e) for e in entries if e.get("imagined")]}
+
+
+def _imagined_rows(e: dict) -> dict[str, Any]:
+    """One run's ``eval.imagined``: per policy, its imagined return in each member beside its real one."""
+    im = e["imagined"]
+    real = im.get("real") or {}
+    agent = np.asarray(im["agent"], np.float64)  # [seeds, members]
+    policies = [("agent", agent.mean(0).tolist(),
+                 None if real.get("agent") is None else float(np.mean(real["agent"])))]
+    policies += [(name, im[name], real.get(name)) for name in ("zero_action", "random") if name in im]
+    return {"name": e["name"], "env": e["env"], "sampler": e["sampler"], "sweep": e["sweep"],
+            "run_dir": e["run_dir"], "episodes": im.get("episodes"),
+            "policies": [{"policy": p, "imagined_per_member": m, "real": r} for p, m, r in policies],
+            "orders_zero_action_and_random_as_real": im.get("orders_zero_action_and_random_as_real")}
 
 
 def _behavior(entries: list[dict]) -> dict[str, dict]:
@@ -502,6 +521,21 @@ def render_markdown(report: dict, plots: dict[str, list[str]]) -> str:
         lines.append(f"| {r['env']} | {r['ratio']:g} | {r['sampler']} | "
                      + (f"{sweep_text(r.get('sweep')) or '–'} | " if swept else "")
                      + f"{_fmt(r['exploitation_gap'])} | {_fmt(r['iqm']['point'])} |")
+    if report.get("imagined"):
+        lines += ["", "## Imagined whole episodes", "",
+                  "Each policy's mean return over whole imagined episodes in each world-model member (the "
+                  "members the agent trained in, from its start states), beside its real-env return; *agent* "
+                  "is the mean over seeds. Members that do not rank the zero-action and random policies as "
+                  "the real env does give the agent a reward signal it cannot learn the task from.", "",
+                  "| run | env | sampler | policy | imagined, per member | real | members ordering zero action "
+                  "vs random as real |", "|---|---|---|---|---|---:|---|"]
+        for run in report["imagined"]:
+            orders = run.get("orders_zero_action_and_random_as_real")
+            ordered = "–" if orders is None else f"{sum(orders)} of {len(orders)}"
+            for i, p in enumerate(run["policies"]):
+                lines.append(f"| {Path(run['run_dir']).name} | {run['env']} | {run['sampler']} | {p['policy']} | "
+                             + ", ".join(_fmt(x) for x in p["imagined_per_member"])
+                             + f" | {_fmt(p['real'])} | {ordered if i == 0 else ''} |")
     lines += _reference_lines(report, sweep_text)
     return "\n".join(lines) + "\n"
 

@@ -170,3 +170,8 @@ def test_a_visual_run_draws_its_pictures_and_the_report_shows_them(visual_run, t
     assert gif.n_frames == 41 and gif.size == (128, 128)  # reset + 40 steps, never terminating
     md = write_report([visual_run], tmp_path / "report").read_text()
     assert "## Pictures" in md and "open_loop.png" in md and "episode.gif" in md
+    # The imagined section: one row per policy, the members' returns beside the real one.
+    imagined = r["eval"]["imagined"]
+    section = md.split("## Imagined whole episodes")[1]
+    zero_row = next(line for line in section.splitlines() if "| zero_action |" in line)
+    assert f"{imagined['zero_action'][0]:.1f}" in zero_row and f"{r['eval']['zero_action_return_mean']:.1f}" in zero_row
