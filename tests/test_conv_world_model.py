@@ -166,3 +166,31 @@ def test_an_ensemble_too_large_for_memory_is_refused_up_front_with_the_estimate(
     with pytest.raises(PowerkitError, match=r"2 members at batch_size 4 need about .* GiB .*lower "
                                             r"world_model.params.batch_size"):
         train_members(member, cfg, rising_cheetah, rising_cheetah, example, keys, data_keys, fixed_steps=1)
+
+
+def test_a_host_epoch_of_members_one_at_a_time_trains_what_one_program_of_all_does(rising_cheetah):
+    """On a CPU a conv ensemble fed from the host steps each member by its own program
+    (faster there than all members in one); the members' params after an epoch are the ones
+    the single program of all members gives."""
+    import optax
+
+    from powerkit.worldmodels.member import init_ensemble
+    from powerkit.worldmodels.train import HostRows, make_host_epoch
+
+    vmapped, in_turn = (dataclasses.replace(tiny(), member_axis=axis) for axis in ("vmap", "map"))
+    tx = optax.adam(1e-3)
+    example = rising_cheetah.batch(np.arange(8))
+    params = init_ensemble(vmapped, jax.random.split(jax.random.PRNGKey(0), 3), example)
+    opt_state = jax.vmap(tx.init)(params)
+    _, data_keys = member_keys_for(jax.random.PRNGKey(1), 3)
+    rows = HostRows(rising_cheetah)
+    outs = [make_host_epoch(m, tx, 64, len(rising_cheetah))(params, opt_state, data_keys, 0, rows)
+            for m in (vmapped, in_turn)]
+    (p_all, _, loss_all), (p_each, _, loss_each) = outs
+    assert loss_all.shape == loss_each.shape == (3,)
+    np.testing.assert_allclose(np.asarray(loss_each), np.asarray(loss_all), rtol=1e-4)
+    for a, b in zip(jax.tree.leaves(p_all), jax.tree.leaves(p_each)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=1e-5)
+    moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(p_each),
+                                                                               jax.tree.leaves(params))]
+    assert max(moved) > 1e-3  # the epoch trained

@@ -195,16 +195,37 @@ def _check_batches(batch_size: int, n_train: int) -> None:
 def make_host_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch_size: int,
                     n_train: int) -> Callable:
     """An epoch fed from host memory: the same minibatches as ``make_epoch``, each gathered
-    on the host and stepped by one jitted program (for frames too large for the device)."""
+    on the host and stepped by one jitted program (for frames too large for the device).
+
+    A member that runs its ensemble in turn (``map_members``: conv members on a CPU) is
+    instead stepped by one single-member program dispatched once per member: on XLA:CPU that
+    trains 1.2x (M = 3, the CPU manifest) to 1.8x (M = 10) faster than all members in one
+    program (docs/performance.md). The members' minibatches, keys
+    and updates are the same either way."""
     _check_batches(batch_size, n_train)
     step_all = jax.jit(_step_all(member, tx))
     batches_fn = jax.jit(_epoch_batches, static_argnums=(2, 3))
+    one_at_a_time = bool(getattr(member, "map_members", False))
 
     def epoch(params, opt_state, member_keys, epoch_idx, data: HostRows):
+        batches = np.asarray(batches_fn(member_keys, epoch_idx, n_train, batch_size))  # [n, M, B]
         reported = []
-        for idx in np.asarray(batches_fn(member_keys, epoch_idx, n_train, batch_size)):
-            params, opt_state, r = step_all(params, opt_state, data.batch(idx))
-            reported.append(r)
+        if not one_at_a_time:
+            for idx in batches:
+                params, opt_state, r = step_all(params, opt_state, data.batch(idx))
+                reported.append(r)
+            return params, opt_state, jnp.stack(reported).mean(0)
+        # Each member's own params and optimiser state, as a leading axis of one (step_all's shape).
+        own = [jax.tree.map(lambda x: x[m:m + 1], (params, opt_state)) for m in range(batches.shape[1])]
+        for idx in batches:
+            batch = data.batch(idx)  # every member's minibatch, gathered on the host at once
+            row = []
+            for m, (p, o) in enumerate(own):
+                p, o, r = step_all(p, o, jax.tree.map(lambda x: x[m:m + 1], batch))
+                own[m] = (p, o)
+                row.append(r)
+            reported.append(jnp.concatenate(row))
+        params, opt_state = jax.tree.map(lambda *xs: jnp.concatenate(xs), *own)
         return params, opt_state, jnp.stack(reported).mean(0)
 
     return epoch
