@@ -8,6 +8,8 @@
 # CPU-sized (2 cores), chosen by measurement on this CPU, 2026-12-18. In a fresh clone and venv
 # the whole run took 4,192 s (70 minutes; pip install 111 s before it), nothing else running:
 # dataset 935 s, world models 1,066 s, agent 1,741 s, evaluation 413 s (docs/results.md).
+# Since (3895acd) the world models train each member by its own program on a CPU: 607 s for
+# the same models (docs/performance.md); evaluation adds ~110 s of imagined episodes (eval.imagined).
 # - Behaviour PPO: 1M steps, five checkpoints (returns -404.8 -> -221.0 -> 68.4 -> 8.3 ->
 #   148.7); 10,000 frames of whole episodes from each (10 envs, one round of 1,000 steps:
 #   collect_envs).
