@@ -200,8 +200,8 @@ def make_host_epoch(member: WorldModelMember, tx: optax.GradientTransformation, 
     A member that runs its ensemble in turn (``map_members``: conv members on a CPU) is
     instead stepped by one single-member program dispatched once per member: on XLA:CPU that
     trains 1.2x (M = 3, the CPU manifest) to 1.8x (M = 10) faster than all members in one
-    program (docs/performance.md). The members' minibatches, keys
-    and updates are the same either way."""
+    program (docs/performance.md). The members' minibatches, keys and updates are the same
+    either way."""
     _check_batches(batch_size, n_train)
     step_all = jax.jit(_step_all(member, tx))
     batches_fn = jax.jit(_epoch_batches, static_argnums=(2, 3))
