@@ -4,8 +4,8 @@ Inside a ``while`` loop (``lax.scan``, ``fori_loop``: PPO's epochs and minibatch
 training epoch) XLA:CPU leaves the convolutions of a convolution's backward pass in the
 layouts autodiff gave them (e.g. ``f01b_i01o->01bf`` for the kernel's gradient) and runs them
 on its generic emitter instead of Eigen's: the conv agent's gradient ran ~9x slower in PPO's
-minibatch scan than as a program of its own (jax-ml/jax#12868; benchmarks/conv_in_loops.py). ``conv2d`` computes the
-same gradients as convolutions already in the canonical ``NHWC``/``HWIO`` layout, the
+minibatch scan than as a program of its own (jax-ml/jax#12868; benchmarks/conv_in_loops.py).
+``conv2d`` computes the same gradients as convolutions already in the canonical ``NHWC``/``HWIO`` layout, the
 transposes that put them there fenced by ``optimization_barrier`` so that XLA cannot fold
 them back into the convolution. Forward pass and values: the same ``lax`` convolution.
 On other backends ``Conv`` differentiates the plain convolution.

@@ -12,33 +12,18 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from powerkit.agents.policy import Policy
-from powerkit.evaluate.episodes import run_episodes
+from powerkit.evaluate.imagined import make_members_episodes
 from powerkit.manifest import EarlyStoppingSpec
 from powerkit.worldmodels.env import WorldModelEnv
 
 
 def make_holdout_evaluator(env: WorldModelEnv, policy: Policy, episodes: int) -> Callable[[Any, jax.Array], jax.Array]:
-    """Jitted ``(agent_params, key) -> [K]``: mean return of ``episodes`` whole episodes in
-    each of the env's K members (no level changes), acting deterministically."""
-    params = env.default_params
-
-    def in_member(agent_params, member, key):
-        reset = jax.vmap(env.reset_to_member, (0, None, None))
-        step = jax.vmap(env.step, (0, 0, 0, None))
-        return run_episodes(lambda keys: reset(keys, member, params),
-                            lambda keys, state, action: step(keys, state, action, params),
-                            env.action_spec, env.max_steps, policy, agent_params, key, episodes, True).returns
-
-    def evaluate(agent_params, key):
-        k = env.num_members
-        per_member = jax.vmap(lambda m, key: in_member(agent_params, m, key))(jnp.arange(k), jax.random.split(key, k))
-        return per_member.mean(-1)
-
-    return jax.jit(evaluate)
+    """``(agent_params, key) -> [K]``: mean return of ``episodes`` whole episodes in each of
+    the env's K members (no level changes), acting deterministically."""
+    return make_members_episodes(env, policy, episodes, True)
 
 
 @dataclass

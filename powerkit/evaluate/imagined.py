@@ -41,17 +41,26 @@ def make_member_episodes(env: WorldModelEnv, policy: Policy, episodes: int, dete
     return jax.jit(play)
 
 
-def imagined_returns(env: WorldModelEnv, policy: Policy, policy_params: Any, key: jax.Array, episodes: int,
-                     deterministic: bool) -> np.ndarray:
-    """``[K]``: the mean return of ``episodes`` whole imagined episodes in each of the env's K
-    members (one compiled program, the members one after another)."""
+def make_members_episodes(env: WorldModelEnv, policy: Policy, episodes: int, deterministic: bool):
+    """``(policy_params, key) -> [K]``: the mean return of ``episodes`` whole episodes in each
+    of the env's K members, each on its own key (``split(key, K)``), through one compiled
+    single-member program (``make_member_episodes``) called once per member."""
     play = make_member_episodes(env, policy, episodes, deterministic)
     params = env.default_params
-    out = []
-    for m, k in enumerate(jax.random.split(key, env.num_members)):
-        one = params._replace(ensemble=jax.tree.map(lambda p: jnp.asarray(p)[m:m + 1], params.ensemble))
-        out.append(float(np.mean(np.asarray(play(policy_params, one, k)))))
-    return np.asarray(out)
+    members = [params._replace(ensemble=jax.tree.map(lambda p: jnp.asarray(p)[m:m + 1], params.ensemble))
+               for m in range(env.num_members)]
+
+    def evaluate(policy_params, key):
+        keys = jax.random.split(key, env.num_members)
+        return jnp.stack([play(policy_params, one, k).mean() for one, k in zip(members, keys)])
+
+    return evaluate
+
+
+def imagined_returns(env: WorldModelEnv, policy: Policy, policy_params: Any, key: jax.Array, episodes: int,
+                     deterministic: bool) -> np.ndarray:
+    """``[K]``: the mean return of ``episodes`` whole imagined episodes in each of the env's K members."""
+    return np.asarray(make_members_episodes(env, policy, episodes, deterministic)(policy_params, key), np.float64)
 
 
 def imagined_references(env: WorldModelEnv, agent, key: jax.Array, episodes: int, deterministic: bool,
