@@ -47,7 +47,7 @@ def world_models_key(data: dict, dataset: str, version: int = 1) -> str:
     subsample = {} if ratio >= 100 else {"ratio": ratio, "subsample_seed": params.get("subsample_seed", 0)}
     # routing and projection change how the agent's envs step, not what is trained.
     world_model = {k: v for k, v in dict(data["world_model"]).items()
-                   if k not in ("project_observations", "data_bounds_margin", "start_states")}
+                   if k not in ("project_observations", "data_bounds_margin", "start_states", "episode_steps")}
     ensemble = {k: v for k, v in dict(world_model.get("ensemble") or {}).items() if k != "routing"}
     world_model["ensemble"] = ensemble
     key = {"dataset": dataset, "subsample": subsample, "world_model": world_model}

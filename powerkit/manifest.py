@@ -108,6 +108,12 @@ class WorldModelStage(StageSpec):
         "observation of the dataset (HalfCheetah's models are far worse in the first ~30 steps after "
         "a reset, where the data has few rows, than later in an episode).",
     )
+    episode_steps: int | None = Field(
+        None, ge=1, description="Truncate the agent's imagined episodes after this many steps (bootstrapped "
+        "from the value, as a time limit), at most the real env's episode length; None: full-length episodes, "
+        "as Algorithm 1 rolls out. For models that drift long before the real episode ends. Evaluators "
+        "(hold-out members, eval.imagined) still play whole episodes.",
+    )
     data_bounds_margin: float | None = Field(
         None, ge=0, description="Also clip predicted observations to the box of the training data's "
         "observations, widened on each side by this fraction of its width; None: off. For unbounded "

@@ -279,7 +279,8 @@ class AgentStage(Stage):
         if self.m.evaluate.curve_episodes:
             monitors.append(RealEnvCurve(ctx.env, self.m.evaluate.curve_episodes, self.m.evaluate.seeds, ctx.key))
         if ensemble is not None and ensemble.holdout_params is not None:
-            env = agent_model_env(self.m, ctx, art, holdout=True)
+            # Hold-out returns stand in for real ones (selection, the gap): whole episodes.
+            env = agent_model_env(self.m, ctx, art, holdout=True, whole_episodes=True)
             monitors.append(HoldoutMonitor(env, self.m.agent.early_stopping, ctx.run_dir, ctx.logger, ctx.key))
         return monitors
 
@@ -372,7 +373,7 @@ class EvaluateStage(Stage):
             # The evaluated params in the members the agent trained in, beside the real returns.
             evaluated = selected if agent.holdout is not None else trained
             evaluation["imagined"] = imagined_references(
-                agent_model_env(self.m, ctx, art, holdout=False), evaluated, ctx.key, episodes,
+                agent_model_env(self.m, ctx, art, holdout=False, whole_episodes=True), evaluated, ctx.key, episodes,
                 bool(evaluation.get("deterministic", True)), evaluation)
         logged = ("return_mean", "return_mean_sampled", "random_return_mean")
         ctx.logger.log("evaluate", trained.env_steps, {k: evaluation[k] for k in logged if k in evaluation})
@@ -385,20 +386,25 @@ class EvaluateStage(Stage):
 STAGES: tuple[type[Stage], ...] = (DatasetStage, WorldModelsStage, AgentStage, EvaluateStage)
 
 
-def agent_model_env(m, ctx, art, holdout: bool):
-    """The ensemble's (or its hold-out members') env as the manifest ``m`` has the agent see it."""
+def agent_model_env(m, ctx, art, holdout: bool, whole_episodes: bool = False):
+    """The ensemble's (or its hold-out members') env as the manifest ``m`` has the agent see it;
+    ``whole_episodes``: without ``world_model.episode_steps``, for evaluators that set imagined
+    returns beside real ones."""
     return model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=holdout,
                      project=m.world_model.project_observations, data_bounds_margin=m.world_model.data_bounds_margin,
-                     start_states=m.world_model.start_states)
+                     start_states=m.world_model.start_states,
+                     episode_steps=None if whole_episodes else m.world_model.episode_steps)
 
 
 def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
-              data_bounds_margin: float | None = None, start_states: str = "episode_starts"):
+              data_bounds_margin: float | None = None, start_states: str = "episode_starts",
+              episode_steps: int | None = None):
     """A ``WorldModelEnv`` over the ensemble's members (or its hold-out members), starting
     from the dataset's episode starts, ending by the real env's rules, its predictions kept
     inside the observation space (``project``) and, with ``data_bounds_margin``, inside
     the dataset's box widened by that fraction; ``start_states="all"``: episodes start from
-    any observation of the dataset instead of its episode starts."""
+    any observation of the dataset instead of its episode starts; ``episode_steps``: episodes
+    truncated after that many steps (at most the real env's time limit)."""
     import jax.numpy as jnp
 
     from powerkit.envs.projection import ObservationProjection
@@ -417,7 +423,8 @@ def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
     # Observations as the rows see them (stacks of frames on a pixel env), uint8 pixels kept uint8.
     starts = dataset.start_obs if start_states == "episode_starts" else dataset.observe(np.unique(dataset.obs_index))
     return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(starts)),
-                         real_env.termination_fn, real_env.max_steps, space, real_env.action_space(),
+                         real_env.termination_fn, min(real_env.max_steps, episode_steps or real_env.max_steps),
+                         space, real_env.action_space(),
                          projection=projection)
 
 

@@ -238,3 +238,35 @@ def test_start_states_all_resets_to_any_observation_of_the_dataset(envs):
     assert reset_obs(model_env(real, ensemble, dataset, holdout=False)) == {tuple(frames[0].round(4))}
     every = reset_obs(model_env(real, ensemble, dataset, holdout=False, start_states="all"))
     assert every == {tuple(frames[i].round(4)) for i in (0, 2, 4, 6, 8)}
+
+
+def test_episode_steps_truncates_the_agents_imagined_episodes_but_not_the_evaluators(envs):
+    """``world_model.episode_steps``: the agent's env ends its episodes by a time limit of that
+    many steps (truncated, not terminated); the evaluators' env (``whole_episodes``) keeps the
+    real env's; the models' cache key ignores it (it changes how the agent steps, not what is trained)."""
+    from powerkit.cache import world_models_key
+    from powerkit.stages import agent_model_env
+
+    real = envs["CartPole-v1"]
+    member = DriftMember(real.obs_shape, real.action_spec)
+    ensemble = SimpleNamespace(member=member, params={"scale": jnp.ones((1, 4)), "drift": jnp.zeros((1, 4))},
+                               holdout_params=None)
+    dataset = SimpleNamespace(start_obs=np.zeros((1, 4), np.float32))
+    world_model = SimpleNamespace(project_observations=True, data_bounds_margin=None,
+                                  start_states="episode_starts", episode_steps=7)
+    m, ctx = SimpleNamespace(world_model=world_model), SimpleNamespace(env=real)
+    art = {"world_models": ensemble, "dataset": SimpleNamespace(train=dataset)}
+
+    def first_done(env):
+        _, state = env.reset_to_member(jax.random.PRNGKey(0), 0)
+        for t, key in enumerate(jax.random.split(jax.random.PRNGKey(1), real.max_steps), start=1):
+            _, state, _, terminated, truncated, _ = env.step(key, state, 0)
+            if bool(terminated | truncated):
+                return t, bool(terminated), bool(truncated)
+
+    assert first_done(agent_model_env(m, ctx, art, holdout=False)) == (7, False, True)
+    assert agent_model_env(m, ctx, art, holdout=False, whole_episodes=True).max_steps == real.max_steps
+    world_model.episode_steps = 10 * real.max_steps  # capped at the real env's time limit
+    assert agent_model_env(m, ctx, art, holdout=False).max_steps == real.max_steps
+    data = {"dataset": {"params": {}}, "world_model": {"plugin": "mlp", "episode_steps": None}}
+    assert world_models_key(data, "d") == world_models_key({**data, "world_model": {"plugin": "mlp", "episode_steps": 50}}, "d")
