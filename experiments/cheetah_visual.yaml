@@ -24,6 +24,10 @@
 #   convolutions' gradients inside PPO's scans, benchmarks/conv_in_loops.py). Result: the
 #   agent moves forward (+0.11 m/s against the zero-action policy's +0.05) but its IQM return,
 #   -4.6 [-78.5, 75.5], does not beat the zero-action policy's 48.0: it pays the control cost.
+# Not better (2026-12-18, docs/results.md): faster behaviour data and a 2.5 m view
+# (dataset.params.ppo.total_timesteps=2000000 env.params.pixels.view_width=2.5: IQM -19.8
+# [-94.8, 28.9], every imagined episode pays ~2.7/step whatever the policy), and on those
+# models 10-step imagined episodes (world_model.episode_steps=10: -126.7 [-226.6, -58.6]).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
