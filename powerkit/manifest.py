@@ -112,7 +112,8 @@ class WorldModelStage(StageSpec):
         None, ge=1, description="Truncate the agent's imagined episodes after this many steps (bootstrapped "
         "from the value, as a time limit), at most the real env's episode length; None: full-length episodes, "
         "as Algorithm 1 rolls out. For models that drift long before the real episode ends. Evaluators "
-        "(hold-out members, eval.imagined) still play whole episodes.",
+        "(hold-out members, eval.imagined) still play whole episodes; the in-model returns logged in "
+        "training are of the short ones (so the exploitation gap compares unlike lengths).",
     )
     data_bounds_margin: float | None = Field(
         None, ge=0, description="Also clip predicted observations to the box of the training data's "
