@@ -27,7 +27,8 @@
 # Not better (2026-12-18, docs/results.md): faster behaviour data and a 2.5 m view
 # (dataset.params.ppo.total_timesteps=2000000 env.params.pixels.view_width=2.5: IQM -19.8
 # [-94.8, 28.9], every imagined episode pays ~2.7/step whatever the policy), and on those
-# models 10-step imagined episodes (world_model.episode_steps=10: -126.7 [-226.6, -58.6]).
+# models 10-step imagined episodes (world_model.episode_steps=10: -126.7 [-226.6, -58.6]; on
+# this manifest's own data and models 1.9 [-51.5, 42.1]).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
