@@ -443,7 +443,8 @@ def check_manifest(
         base.pop("sweep")
     names = _short_names(list(grid))
     # A key only include entries name: its short name among all keys, the grid's ids unchanged.
-    extra = [k for sub in includes for k in sub if k not in grid]
+    # Each key once: a key that two entries name is still one key (its short name unchanged).
+    extra = list(dict.fromkeys(k for sub in includes for k in sub if k not in grid))
     names.update({k: v for k, v in _short_names(list(grid) + extra).items() if k not in names})
     cells: list[SweepCell] = []
     outcomes: list[tuple[str, dict[str, Any], list[Problem]]] = []

@@ -101,6 +101,16 @@ def test_include_adds_sub_grids_after_the_grid(tmp_path):
     assert cells[8].resolved.params_of("dataset").ratio == 100
 
 
+def test_a_key_that_several_include_entries_name_keeps_its_short_name(tmp_path):
+    # Adding an entry that repeats a key must not rename the cells already run (their run
+    # directories are how a study resumes).
+    path, _ = with_include(tmp_path, "    - {sampler.plugin: dr, evaluate.seeds: 3}\n"
+                                     "    - {sampler.plugin: dr, evaluate.seeds: 3, agent.params.lr: 1e-3}\n")
+    ids = [c.id for c in load_sweep(path)][len(CELLS):]
+    assert ids == ["sampler=dr,ratio=20,seeds=3", "sampler=dr,ratio=100,seeds=3",
+                   "sampler=dr,ratio=20,seeds=3,lr=0.001", "sampler=dr,ratio=100,seeds=3,lr=0.001"]
+
+
 def test_bad_include_entries_are_positioned_and_validate_names_them(tmp_path, capsys):
     # A bad value: at the value in the entry, with the cells that have it.
     path, text = with_include(tmp_path, "    - {seed: 1, dataset.params.ratio: [20, 101]}\n")
