@@ -30,6 +30,11 @@
 # IQM is 137.9 [-20.8, 1,399.1]: 0.27x the online PPO (seeds 2,043.7, -75.3, 88.2, 215.4,
 # 110.0; every one above random, one in five runs). Stages then, on shared cores: dataset
 # 2,285 s, world models 2,926 s, agent 1,211 s (5 seeds), evaluate 508 s.
+# Short imagined episodes (2026-12-21, 5 seeds each, all on one dataset and ensemble made again
+# that sitting, the online PPO rerun beside them: 1,397.3): world_model.episode_steps=100 gives
+# IQM 487.7 [-470.0, 983.8] (0.47x the online PPO from random), against -300.9 [-712.1, 145.7]
+# for this manifest's full-length episodes (0.02x); 30, 50 and 200 steps fall between (no trend). The
+# CIs overlap and 0.8x is not reached; the study runs the 100-step cell beside the default.
 name: halfcheetah
 seed: 0
 

@@ -16,7 +16,9 @@
 # dataset 2,173 s of wall time (669 s of it paused), cached since. Since 2026-12-18 (second
 # sitting) imagined episodes start anywhere in the data and the headline cell has 5 seeds:
 # dr at 100% 137.9 [-20.8, 1,399.1], 0.27x the online PPO (docs/results.md); the sparse cells
-# stay below random.
+# stay below random. 2026-12-21 (the dataset, ensemble and online cell made again; not the
+# same numbers): dr at 100% -300.9 [-712.1, 145.7] with full-length imagined episodes, 487.7
+# [-470.0, 983.8] with 100-step ones (the extra include cell; 0.47x), online 1,397.3.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
@@ -78,5 +80,8 @@ sweep:
   include:
     # The headline cell (POWER against the online PPO) at 5 seeds: its 3-seed CI was too wide to tell.
     - {sampler.plugin: dr, dataset.params.ratio: 100, evaluate.seeds: 5}
+    # The same with 100-step imagined episodes (truncated, bootstrapped): the best of the
+    # horizons measured on 2026-12-21 (docs/results.md); Algorithm 1's full length stays the default.
+    - {sampler.plugin: dr, dataset.params.ratio: 100, evaluate.seeds: 5, world_model.episode_steps: 100}
     # The online baseline: the same agent and budget in the real env (no dataset, models or sampler).
     - {agent.plugin: ppo_online, sampler.plugin: dr, dataset.params.ratio: 100}
