@@ -189,8 +189,11 @@ def test_a_host_epoch_of_members_one_at_a_time_trains_what_one_program_of_all_do
     (p_all, _, loss_all), (p_each, _, loss_each) = outs
     assert loss_all.shape == loss_each.shape == (3,)
     np.testing.assert_allclose(np.asarray(loss_each), np.asarray(loss_all), rtol=1e-4)
+    # A grouped convolution sums in another order than each member's own, and Adam scales
+    # such float differences up on near-zero gradients: up to ~3e-5 on some CPUs, a few % of
+    # one step (lr 1e-3); training on another member's rows would differ by whole steps.
     for a, b in zip(jax.tree.leaves(p_all), jax.tree.leaves(p_each)):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=1e-4)
     moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(p_each),
                                                                                jax.tree.leaves(params))]
     assert max(moved) > 1e-3  # the epoch trained
