@@ -253,6 +253,10 @@ def _imagined_rows(e: dict) -> dict[str, Any]:
     agent = np.asarray(im["agent"], np.float64)  # [seeds, members]
     policies = [("agent", agent.mean(0).tolist(),
                  None if real.get("agent") is None else float(np.mean(real["agent"])))]
+    if "agent_forward_velocity" in im:  # Brax's locomotion envs: what the members make of its gait
+        real_velocity = real.get("agent_forward_velocity")
+        policies.append(("agent, forward m/s", np.mean(im["agent_forward_velocity"], 0).tolist(),
+                         None if real_velocity is None else float(np.mean(real_velocity))))
     policies += [(name, im[name], real.get(name)) for name in ("zero_action", "random") if name in im]
     return {"name": e["name"], "env": e["env"], "sampler": e["sampler"], "sweep": e["sweep"],
             "run_dir": e["run_dir"], "episodes": im.get("episodes"),

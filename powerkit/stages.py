@@ -425,6 +425,7 @@ def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
     return WorldModelEnv(ensemble.member, WorldModelEnvParams(params, jnp.asarray(starts)),
                          real_env.termination_fn, min(real_env.max_steps, episode_steps or real_env.max_steps),
                          space, real_env.action_space(),
-                         projection=projection)
+                         projection=projection,
+                         forward_velocity_index=getattr(real_env, "forward_velocity_index", None))
 
 

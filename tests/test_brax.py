@@ -29,7 +29,9 @@ def random_rollout(env, num_envs: int, steps: int, seed: int = 0):
             ka, ks = jax.random.split(k)
             action = env.action_spec.random(ka, num_envs)
             out = batch.step(ks, state, action)
-            return out.state, (out.obs, out.reward, out.done, out.truncated, out.final_obs, state.t)
+            # The root's x velocity in the physics state the step left (a fresh start's where it ended).
+            root_vx = out.state.physics.pipeline_state.qd[:, 0]
+            return out.state, (out.obs, out.reward, out.done, out.truncated, out.final_obs, state.t, root_vx)
 
         _, trace = jax.lax.scan(body, state, jax.random.split(key, steps))
         return obs, trace
@@ -48,8 +50,22 @@ def hopper_rollout(registry):
     return env, random_rollout(env, NUM_ENVS, STEPS)
 
 
+@pytest.fixture(scope="module")
+def rollout_of(registry, hopper_rollout):
+    """``env_id -> (env, rollout)``: each env compiled and rolled out once for the module."""
+    made = {"hopper": hopper_rollout}
+
+    def get(env_id: str):
+        if env_id not in made:
+            env = make_brax_env(BraxEnvParams(env_id=env_id), registry)
+            made[env_id] = env, random_rollout(env, NUM_ENVS, STEPS, seed=1)
+        return made[env_id]
+
+    return get
+
+
 def test_the_adapter_obeys_the_batch_env_contract(hopper_rollout):
-    env, (first_obs, (obs, reward, done, truncated, final_obs, t)) = hopper_rollout
+    env, (first_obs, (obs, reward, done, truncated, final_obs, t, _)) = hopper_rollout
     assert env.obs_shape == (11,) and env.action_spec.size == 3 and not env.action_spec.discrete
     assert first_obs.shape == (NUM_ENVS, 11) and obs.shape == (STEPS, NUM_ENVS, 11)
     assert reward.shape == done.shape == truncated.shape == (STEPS, NUM_ENVS) and np.isfinite(reward).all()
@@ -101,18 +117,33 @@ def test_results_name_the_physics(registry):
 
 
 @pytest.mark.parametrize("env_id", ["hopper", "walker2d", "ant"])
-def test_termination_rule_agrees_with_the_env_on_real_rollouts(registry, hopper_rollout, env_id):
-    if env_id == "hopper":  # one compiled hopper serves both tests
-        env, (_, (_, _, done, truncated, final_obs, _)) = hopper_rollout
-    else:
-        env = make_brax_env(BraxEnvParams(env_id=env_id), registry)
-        _, (_, _, done, truncated, final_obs, _) = random_rollout(env, NUM_ENVS, STEPS, seed=1)
+def test_termination_rule_agrees_with_the_env_on_real_rollouts(rollout_of, env_id):
+    env, (_, (_, _, done, truncated, final_obs, _, _)) = rollout_of(env_id)
     terminated = done & ~truncated
     predicted = np.asarray(env.termination_fn(jnp.asarray(final_obs)))
     assert terminated.sum() > 20 and (~terminated).sum() > 1000  # both sides of the rule are exercised
     # On every step of 3,200 real transitions: the rule on the observation the step reached
     # is the env's own done.
     np.testing.assert_array_equal(predicted, terminated)
+
+
+@pytest.mark.parametrize("env_id", ["hopper", "walker2d", "ant"])
+def test_the_declared_forward_velocity_dimension_is_the_roots_x_velocity(rollout_of, env_id):
+    """What a world-model env reports as the body's forward velocity (its predicted
+    observation at ``forward_velocity_index``) is, on the real env's own observations, the
+    physics state's ``qd[0]`` on every step that did not end an episode."""
+    env, (_, (_, _, done, _, final_obs, _, root_vx)) = rollout_of(env_id)
+    assert np.abs(root_vx).max() > 0.1  # random bodies move
+    np.testing.assert_array_equal(final_obs[~done][:, env.forward_velocity_index], root_vx[~done])
+
+
+def test_halfcheetah_declares_its_forward_velocity_dimension(registry):
+    """HalfCheetah's rollouts are the dearest to compile here: its layout (``q[1:]``, then
+    ``qd``) is read off one reset instead."""
+    env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="positional"), registry)
+    physics = env.env.reset(jax.random.PRNGKey(0))
+    assert float(jnp.abs(physics.pipeline_state.qd[0])) > 0  # the reset's velocity noise
+    assert physics.obs[env.forward_velocity_index] == physics.pipeline_state.qd[0]
 
 
 def test_unknown_env_or_backend_is_a_validation_error_listing_the_choices():
@@ -152,6 +183,12 @@ def test_a_tiny_hopper_pipeline_runs_end_to_end(tmp_path_factory, stage_cache):
     # Brax's locomotion envs report the body's forward velocity; continuous actions get the
     # zero-action reference beside the random one.
     assert np.isfinite(r["eval"]["forward_velocity_mean"]) and np.isfinite(r["eval"]["zero_action_return_mean"])
+    # ... and the members predict it: the agent's imagined velocity per seed and member,
+    # beside its real one.
+    imagined = r["eval"]["imagined"]
+    assert np.shape(imagined["agent_forward_velocity"]) == (1, 2)
+    assert np.isfinite(imagined["agent_forward_velocity"]).all()
+    assert imagined["real"]["agent_forward_velocity"] == r["eval"]["seed_forward_velocity_means"]
 
 
 @pytest.mark.parametrize("env_id", ["hopper", "halfcheetah"])

@@ -42,6 +42,9 @@ class Env(Protocol):
 
     # Optional: ``batch_step(keys [N], state, action)``, the same as ``vmap(step)``, for an
     # env that can do a batch cheaper than its vmapped step (see ``batch_step`` below).
+    # Optional: ``forward_velocity_index: int | None``, the observation dimension that holds
+    # the body's forward velocity, so that a world-model env reports it from its predicted
+    # observations as the real env reports its own (``FORWARD_VELOCITY``).
 
     def observation_space(self) -> Any: ...
 

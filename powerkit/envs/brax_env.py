@@ -42,6 +42,8 @@ class BraxEnv:
     obs_scale: ObsScale
     max_steps: int
     termination_fn: TerminationFn | None
+    # The observation dimension of the root's x velocity (``qd[0]``), where the env is known.
+    forward_velocity_index: int | None = None
 
     def reset(self, key: jax.Array) -> tuple[jax.Array, BraxEnvState]:
         physics = self.env.reset(key)
@@ -134,6 +136,7 @@ class PixelBraxEnv:
         return self.state_env.max_steps
 
     obs_scale = None
+    forward_velocity_index = None  # frames hold no velocity dimension
 
     @property
     def termination_fn(self) -> TerminationFn:
@@ -189,6 +192,12 @@ class PixelBraxEnv:
         return {**self.state_env.describe(), "pixels": self.pixels, "cv2": version("opencv-python-headless")}
 
 
+# Brax's locomotion envs observe ``q`` without the root's x (ant: x and y), then ``qd``: the
+# root's x velocity ``qd[0]`` is the first dimension after the positions. Tested against the
+# physics state on real rollouts (tests/test_brax.py).
+_FORWARD_VELOCITY_INDEX = {"hopper": 5, "walker2d": 8, "halfcheetah": 8, "ant": 13}
+
+
 def make_brax_env(params: BraxEnvParams, registry=None) -> BraxEnv | PixelBraxEnv:
     """Build the Brax env ``params.env_id`` on ``params.backend``; its termination rule comes
     from the ``termination`` component of the same name in ``registry``."""
@@ -206,6 +215,7 @@ def make_brax_env(params: BraxEnvParams, registry=None) -> BraxEnv | PixelBraxEn
         env_id=params.env_id, backend=params.backend, env=env, obs_shape=obs_shape, action_spec=action_spec,
         obs_scale=ObsScale((0.0,) * obs_shape[0], (1.0,) * obs_shape[0]), max_steps=params.episode_length,
         termination_fn=termination_for(params.env_id, registry),
+        forward_velocity_index=_FORWARD_VELOCITY_INDEX.get(params.env_id),
     )
     if params.pixels is None:
         return state_env

@@ -23,7 +23,8 @@ from powerkit.worldmodels.env import WorldModelEnv
 def make_holdout_evaluator(env: WorldModelEnv, policy: Policy, episodes: int) -> Callable[[Any, jax.Array], jax.Array]:
     """``(agent_params, key) -> [K]``: mean return of ``episodes`` whole episodes in each of
     the env's K members (no level changes), acting deterministically."""
-    return make_members_episodes(env, policy, episodes, True)
+    evaluate = make_members_episodes(env, policy, episodes, True)
+    return lambda agent_params, key: evaluate(agent_params, key)[0]
 
 
 @dataclass

@@ -24,8 +24,9 @@ from powerkit.worldmodels.env import WorldModelEnv
 
 
 def make_member_episodes(env: WorldModelEnv, policy: Policy, episodes: int, deterministic: bool):
-    """Jitted ``(policy_params, member_params, key) -> [episodes]`` returns of whole episodes
-    in one member: ``member_params`` is the env's params with the ensemble cut to that member
+    """Jitted ``(policy_params, member_params, key) -> Episodes`` of ``episodes`` whole
+    episodes in one member (returns, lengths, and forward velocities where the env predicts
+    one, else NaN): ``member_params`` is the env's params with the ensemble cut to that member
     (``[1, ...]`` leaves), so every env steps through the member's own weights as one batch
     (``step_batch`` routes them; on a CPU a conv member's weights gathered per env run several
     times slower)."""
@@ -36,15 +37,16 @@ def make_member_episodes(env: WorldModelEnv, policy: Policy, episodes: int, dete
                             lambda keys, state, action: env.step_batch(keys, state, action, member_params,
                                                                        capacity=episodes),
                             env.action_spec, env.max_steps, policy, policy_params, key, episodes,
-                            deterministic).returns
+                            deterministic)
 
     return jax.jit(play)
 
 
 def make_members_episodes(env: WorldModelEnv, policy: Policy, episodes: int, deterministic: bool):
-    """``(policy_params, key) -> [K]``: the mean return of ``episodes`` whole episodes in each
-    of the env's K members, each on its own key (``split(key, K)``), through one compiled
-    single-member program (``make_member_episodes``) called once per member."""
+    """``(policy_params, key) -> ([K], [K])``: the mean return and the mean forward velocity
+    (NaN where the env predicts none) of ``episodes`` whole episodes in each of the env's K
+    members, each on its own key (``split(key, K)``), through one compiled single-member
+    program (``make_member_episodes``) called once per member."""
     play = make_member_episodes(env, policy, episodes, deterministic)
     params = env.default_params
     members = [params._replace(ensemble=jax.tree.map(lambda p: jnp.asarray(p)[m:m + 1], params.ensemble))
@@ -52,15 +54,25 @@ def make_members_episodes(env: WorldModelEnv, policy: Policy, episodes: int, det
 
     def evaluate(policy_params, key):
         keys = jax.random.split(key, env.num_members)
-        return jnp.stack([play(policy_params, one, k).mean() for one, k in zip(members, keys)])
+        runs = [play(policy_params, one, k) for one, k in zip(members, keys)]
+        return (jnp.stack([run.returns.mean() for run in runs]),
+                jnp.stack([run.forward_velocity.mean() for run in runs]))
 
     return evaluate
+
+
+def imagined_episodes(env: WorldModelEnv, policy: Policy, policy_params: Any, key: jax.Array, episodes: int,
+                      deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``([K], [K])``: the mean return and the mean predicted forward velocity (NaN where the
+    env predicts none) of ``episodes`` whole imagined episodes in each of the env's K members."""
+    returns, velocity = make_members_episodes(env, policy, episodes, deterministic)(policy_params, key)
+    return np.asarray(returns, np.float64), np.asarray(velocity, np.float64)
 
 
 def imagined_returns(env: WorldModelEnv, policy: Policy, policy_params: Any, key: jax.Array, episodes: int,
                      deterministic: bool) -> np.ndarray:
     """``[K]``: the mean return of ``episodes`` whole imagined episodes in each of the env's K members."""
-    return np.asarray(make_members_episodes(env, policy, episodes, deterministic)(policy_params, key), np.float64)
+    return imagined_episodes(env, policy, policy_params, key, episodes, deterministic)[0]
 
 
 def imagined_references(env: WorldModelEnv, agent, key: jax.Array, episodes: int, deterministic: bool,
@@ -69,13 +81,21 @@ def imagined_references(env: WorldModelEnv, agent, key: jax.Array, episodes: int
     seed), the random policy and (continuous actions) the zero-action policy, beside their
     real returns from ``real`` (the evaluate plugin's ``seed_return_means``,
     ``random_return_mean``, ``zero_action_return_mean``), and per member whether it orders the
-    references as the real env does. All on the same key: the same start states."""
+    references as the real env does. Where the env predicts the body's forward velocity, also
+    the agent's imagined velocity per seed and member beside its real one
+    (``seed_forward_velocity_means``): a member that has a backward-running agent run forward
+    is fooled in its dynamics, not in its reward head. All on the same key: the same start
+    states."""
     out: dict[str, Any] = {"episodes": episodes, "members": env.num_members}
-    agent_runs = [imagined_returns(env, agent.policy, agent.seed_params(s), key, episodes, deterministic)
+    agent_runs = [imagined_episodes(env, agent.policy, agent.seed_params(s), key, episodes, deterministic)
                   for s in range(agent.seeds)]
-    out["agent"] = np.stack(agent_runs).tolist()  # [seeds, K]
-    out["random"] = imagined_returns(env, RandomPolicy(env.action_spec), None, key, episodes, False).tolist()
+    out["agent"] = np.stack([returns for returns, _ in agent_runs]).tolist()  # [seeds, K]
     real_out = {"agent": real.get("seed_return_means"), "random": real.get("random_return_mean")}
+    velocity = np.stack([v for _, v in agent_runs])
+    if np.isfinite(velocity).all():
+        out["agent_forward_velocity"] = velocity.tolist()  # [seeds, K]
+        real_out["agent_forward_velocity"] = real.get("seed_forward_velocity_means")
+    out["random"] = imagined_returns(env, RandomPolicy(env.action_spec), None, key, episodes, False).tolist()
     if not env.action_spec.discrete:
         out["zero_action"] = imagined_returns(env, ZeroActionPolicy(env.action_spec), None, key, episodes,
                                               True).tolist()

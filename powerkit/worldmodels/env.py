@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from powerkit.agents.ppo.batch_env import BatchStep, RolloutSummary
-from powerkit.envs.base import TerminationFn
+from powerkit.envs.base import FORWARD_VELOCITY, TerminationFn
 from powerkit.envs.spaces import ObsScale
 from powerkit.errors import PowerkitError
 from powerkit.samplers.base import LevelScores, Sampler
@@ -48,6 +48,7 @@ class WorldModelEnv:
         observation_space: Any,
         action_space: Any,
         projection: Callable[[jax.Array], jax.Array] | None = None,
+        forward_velocity_index: int | None = None,
     ):
         if termination_fn is None:
             raise PowerkitError("world_model: this env has no known termination function and a learned "
@@ -61,6 +62,9 @@ class WorldModelEnv:
         self._action_space = action_space
         self.num_members = num_members(params.ensemble)
         self.projection = projection  # predictions back inside the observation space (None: as predicted)
+        # Where the real env's observations hold the body's forward velocity: the step info
+        # then reports the predicted one, so evaluators set it beside the real env's.
+        self.forward_velocity_index = forward_velocity_index
 
     @property
     def default_params(self) -> WorldModelEnvParams:
@@ -115,6 +119,8 @@ class WorldModelEnv:
         )
         info = {"final_observation": next_obs, "member": state.member,
                 "terminated": terminated, "truncated": truncated}
+        if self.forward_velocity_index is not None:
+            info[FORWARD_VELOCITY] = next_obs[self.forward_velocity_index]
         return new_state.obs, new_state, reward, terminated, truncated, info
 
 
