@@ -35,6 +35,10 @@
 # IQM 487.7 [-470.0, 983.8] (0.47x the online PPO from random), against -300.9 [-712.1, 145.7]
 # for this manifest's full-length episodes (0.02x); 30, 50 and 200 steps fall between (no trend). The
 # CIs overlap and 0.8x is not reached; the study runs the 100-step cell beside the default.
+# The agent keeps the GRU PPO's entropy 0.01 and clip 0.5: with Table 7's HalfCheetah values
+# (agent.params.ent_coef=0.003 agent.params.max_grad_norm=1.0, 100-step episodes, 5 seeds)
+# the online PPO rose to 1,716.9 and POWER fell to -63.8 (0.13x; the agents exploit the
+# members), and entropy 0.03 gave 384.4 (docs/results.md, 2026-12-21, second sitting).
 name: halfcheetah
 seed: 0
 
