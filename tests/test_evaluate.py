@@ -80,3 +80,41 @@ def test_episodes_stop_at_the_last_episodes_end_with_the_fixed_length_loops_resu
     np.testing.assert_array_equal(returns, ref_returns)
     np.testing.assert_array_equal(lengths, ref_lengths)
     assert len(calls) == int(np.max(lengths)) < env.max_steps
+
+
+class LinearPolicy:
+    """Push right where ``obs @ w > 0`` (greedy) or with probability ``sigmoid(obs @ w)``;
+    its carry counts steps (a stand-in for a GRU's hidden state, per seed and env)."""
+
+    def initial_carry(self, n):
+        return jnp.zeros((n, 1))
+
+    def act(self, w, carry, obs, key, deterministic):
+        logit = obs @ w
+        action = (logit > 0) if deterministic else jax.random.bernoulli(key, jax.nn.sigmoid(logit))
+        return action.astype(jnp.int32), carry + 1
+
+
+def test_one_program_plays_each_policy_as_it_plays_alone(cartpole_env):
+    """``play_together`` (the evaluation's one compiled program: seeded agents greedy and
+    sampling, and the random policy, each on its own block of envs) gives every policy the
+    episodes its own program gives it, on the same start states."""
+    from powerkit.agents.policy import RandomPolicy
+    from powerkit.evaluate.real_env import make_real_env_evaluator, play_together
+
+    env, policy, episodes, key = cartpole_env, LinearPolicy(), 8, jax.random.PRNGKey(5)
+    w = jnp.array([[0.0, 0.3, 1.0, 0.5], [0.0, 0.0, -1.0, 0.0]])  # two seeds: a balancer, a pusher
+    played = play_together(env, {"greedy": (policy, w, True, 2), "sampled": (policy, w, False, 2),
+                                 "one seed": (policy, w[0], True, 1),
+                                 "random": (RandomPolicy(env.action_spec), None, False, None)}, episodes, key)
+    alone = {"greedy": make_real_env_evaluator(env, policy, episodes, True, 2)(w, key),
+             "sampled": make_real_env_evaluator(env, policy, episodes, False, 2)(w, key),
+             "one seed": make_real_env_evaluator(env, policy, episodes, True, 1)(w[0], key),
+             "random": make_real_env_evaluator(env, RandomPolicy(env.action_spec), episodes, False, 1)(None, key)}
+    for name, ref in alone.items():
+        np.testing.assert_array_equal(played[name].returns, ref.returns, err_msg=name)
+        np.testing.assert_array_equal(played[name].lengths, ref.lengths, err_msg=name)
+    # The blocks really differ: the balancer outlasts the pusher, greedy and sampled differ.
+    greedy = played["greedy"].returns
+    assert greedy.shape == (2, episodes) and greedy[0].mean() > 2 * greedy[1].mean()
+    assert not np.array_equal(greedy, played["sampled"].returns)

@@ -79,6 +79,72 @@ class ZeroActionPolicy:
         return jnp.zeros((obs.shape[0], self.action.size)), carry
 
 
+@dataclass(frozen=True)
+class PanelBlock:
+    """One policy of a ``PolicyPanel``: ``seeds`` agents stacked on a leading params axis
+    (``None``: a policy without params, e.g. the random one), greedy or sampling."""
+
+    policy: Policy
+    seeds: int | None
+    deterministic: bool
+
+    @property
+    def runs(self) -> int:
+        return self.seeds or 1
+
+
+class PolicyPanel:
+    """Several policies in one batch, each acting on its own block of ``episodes`` envs (a
+    seeded block: ``seeds`` blocks, one per agent), so that one compiled program plays them
+    all. An evaluation plays the agent greedy and sampling beside the random and the
+    zero-action policy: on a CPU each Brax program takes 15–60 s to compile, one is enough.
+
+    ``params`` and the carry are tuples, one entry per block; every block gets the same key,
+    so on the same start states (``run_episodes(groups=panel.runs)``) each plays exactly as
+    it would alone. ``act``'s own ``deterministic`` is ignored: each block has its own."""
+
+    def __init__(self, blocks: list[PanelBlock], episodes: int):
+        self.blocks, self.episodes = tuple(blocks), episodes
+
+    @property
+    def runs(self) -> int:
+        """How many blocks of ``episodes`` envs the panel plays (a seeded block counts its seeds)."""
+        return sum(b.runs for b in self.blocks)
+
+    def initial_carry(self, n: int) -> Carry:
+        assert n == self.runs * self.episodes, (n, self.runs, self.episodes)
+        carries = []
+        for b in self.blocks:
+            carry = b.policy.initial_carry(self.episodes)
+            carries.append(carry if b.seeds is None else jax.tree.map(lambda x: jnp.stack([x] * b.seeds), carry))
+        return tuple(carries)
+
+    def act(self, params, carry, obs, key, deterministic: bool = False):
+        actions, carries, start = [], [], 0
+        for b, p, c in zip(self.blocks, params, carry):
+            n = b.runs * self.episodes
+            o = obs[start:start + n]
+            start += n
+            if b.seeds is None:
+                a, c = b.policy.act(p, c, o, key, b.deterministic)
+            else:
+                a, c = jax.vmap(lambda pp, cc, oo, b=b: b.policy.act(pp, cc, oo, key, b.deterministic))(
+                    p, c, o.reshape(b.seeds, self.episodes, *o.shape[1:]))
+                a = a.reshape(n, *a.shape[2:])
+            actions.append(a)
+            carries.append(c)
+        return jnp.concatenate(actions), tuple(carries)
+
+    def split(self, values) -> list:
+        """``[runs * episodes, ...]`` → one ``[runs, episodes, ...]`` array per block."""
+        out, start = [], 0
+        for b in self.blocks:
+            n = b.runs * self.episodes
+            out.append(values[start:start + n].reshape(b.runs, self.episodes, *values.shape[1:]))
+            start += n
+        return out
+
+
 @dataclass
 class TrainedAgent:
     """An agent stage's output: ``seeds`` trained agents behind one ``policy``.

@@ -27,9 +27,12 @@ class Episodes(NamedTuple):
 
 
 def run_episodes(reset: ResetFn, step: StepFn, action_spec: ActionSpec, max_steps: int, policy: Policy,
-                 params: Any, key: jax.Array, episodes: int, deterministic: bool) -> Episodes:
+                 params: Any, key: jax.Array, episodes: int, deterministic: bool, groups: int = 1) -> Episodes:
     """Returns, lengths and forward velocities (``Episodes``) of ``episodes`` episodes, each
     run to its end (at most ``max_steps``).
+
+    ``groups``: the episodes are that many equal blocks that meet the same start states and
+    env keys, block for block (a ``PolicyPanel`` plays one policy per block).
 
     The envs step together until every episode has ended or ``max_steps`` is reached;
     steps after an episode's end (the env has reset) are masked out of its return. The loop
@@ -37,7 +40,12 @@ def run_episodes(reset: ResetFn, step: StepFn, action_spec: ActionSpec, max_step
     in ~20 of its 1000 steps, so evaluating it costs 1/50 of the physics a fixed-length loop
     would (step ``i`` takes the ``i``-th of ``max_steps`` keys either way: same results)."""
     k_reset, k_run = jax.random.split(key)
-    obs, state = reset(jax.random.split(k_reset, episodes))
+    per_group = episodes // groups
+
+    def env_keys(k):
+        return jnp.tile(jax.random.split(k, per_group), (groups, 1)) if groups > 1 else jax.random.split(k, episodes)
+
+    obs, state = reset(env_keys(k_reset))
     step_keys = jax.random.split(k_run, max_steps)
 
     reports_velocity = []  # whether the step's info has FORWARD_VELOCITY (known once traced)
@@ -46,8 +54,7 @@ def run_episodes(reset: ResetFn, step: StepFn, action_spec: ActionSpec, max_step
         i, obs, state, carry, alive, ret, length, distance = c
         k_act, k_env = jax.random.split(step_keys[i])
         action, carry = policy.act(params, carry, obs, k_act, deterministic)
-        obs, state, reward, terminated, truncated, info = step(
-            jax.random.split(k_env, episodes), state, action_spec.to_env(action))
+        obs, state, reward, terminated, truncated, info = step(env_keys(k_env), state, action_spec.to_env(action))
         velocity = info.get(FORWARD_VELOCITY) if isinstance(info, dict) else None
         reports_velocity.append(velocity is not None)
         ret = ret + reward * alive
@@ -67,24 +74,27 @@ def run_episodes(reset: ResetFn, step: StepFn, action_spec: ActionSpec, max_step
 
 
 def real_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes: int,
-                      deterministic: bool) -> Episodes:
+                      deterministic: bool, groups: int = 1) -> Episodes:
     """``run_episodes`` in a real env (an ``Env``: ``reset(key)``, ``step(key, state, action)``)."""
     return run_episodes(jax.vmap(env.reset), batch_step(env), env.action_spec, env.max_steps,
-                        policy, params, key, episodes, deterministic)
+                        policy, params, key, episodes, deterministic, groups)
 
 
 def host_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes: int, deterministic: bool,
-                      seeds: int = 1, record: bool = False):
+                      seeds: int = 1, record: bool = False, groups: int = 1):
     """``run_episodes`` for an env that steps on the host (``host_reset``/``host_step``: a
     pixel env draws its frames between jitted physics steps): ``Episodes`` of
     ``[seeds, episodes]`` arrays. ``params`` are ``seeds`` agents stacked (unstacked when 1, or
     None for a policy without params); every seed meets the same start states and keys, as
     ``make_real_env_evaluator``'s seeds do. The loop stops when every episode has ended.
     ``record``: also the newest frame of the first seed's first episode at every step until
-    it ended, ``[T + 1, h, w, 3]`` (a third value)."""
+    it ended, ``[T + 1, h, w, 3]`` (a third value). ``groups``: as ``run_episodes``'."""
     k_reset, k_run = jax.random.split(key)
-    reset_keys = jnp.tile(jax.random.split(k_reset, episodes), (seeds, 1))
-    obs, state = env.host_reset(reset_keys)
+
+    def env_keys(k):  # every seed's and every group's block of envs on the same keys
+        return jnp.tile(jax.random.split(k, episodes // groups), (seeds * groups, 1))
+
+    obs, state = env.host_reset(env_keys(k_reset))
     step_keys = jax.random.split(k_run, env.max_steps)
     if params is None:
         def act(p, c, o, k):
@@ -106,8 +116,7 @@ def host_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes
         k_act, k_env = jax.random.split(step_keys[i])
         action, carry = act(params, carry, obs.reshape(seeds, episodes, *obs.shape[1:]), k_act)
         action = env.action_spec.to_env(action.reshape(seeds * episodes, *action.shape[2:]))
-        obs, state, reward, terminated, truncated, info = env.host_step(
-            jnp.tile(jax.random.split(k_env, episodes), (seeds, 1)), state, action)
+        obs, state, reward, terminated, truncated, info = env.host_step(env_keys(k_env), state, action)
         reward = np.asarray(reward).reshape(seeds, episodes)
         done = np.asarray(terminated | truncated).reshape(seeds, episodes)
         ret += reward * alive

@@ -10,7 +10,8 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from powerkit.agents.policy import Policy, RandomPolicy, TrainedAgent, ZeroActionPolicy
+from powerkit.agents.policy import (PanelBlock, Policy, PolicyPanel, RandomPolicy, TrainedAgent,
+                                    ZeroActionPolicy)
 from powerkit.errors import PowerkitError
 from powerkit.evaluate.episodes import Episodes, host_env_episodes, real_env_episodes
 from powerkit.evaluate.params import RealEnvEvalParams
@@ -33,6 +34,36 @@ def make_real_env_evaluator(real_env, policy: Policy, episodes: int, determinist
     return jax.jit(jax.vmap(one, (0, None)))
 
 
+def play_together(env, plays: dict[str, tuple[Policy, Any, bool, int | None]], episodes: int,
+                  key: jax.Array, record: bool = False):
+    """Every ``name: (policy, params, deterministic, seeds)`` on ``episodes`` real episodes
+    from the same start states, all in one batch of envs (a ``PolicyPanel``): one compiled
+    program, or one host loop for an env that steps on the host. ``Episodes`` of
+    ``[seeds or 1, episodes]`` arrays per name. ``seeds=None``: a policy without params.
+    ``record`` (host-stepped envs only): also the frames of the first play's first episode,
+    as ``host_env_episodes`` records them (a second value)."""
+    names = list(plays)
+    blocks = [PanelBlock(policy, seeds, det) for policy, _, det, seeds in plays.values()]
+    # A panel's seeded block takes its params stacked, as a vmapped-seed agent holds them.
+    stacked = tuple(p if seeds is None or seeds > 1 else jax.tree.map(lambda x: x[None], p)
+                    for _, p, _, seeds in plays.values())
+    panel = PolicyPanel(blocks, episodes)
+    n = panel.runs * episodes
+    frames = None
+    if hasattr(env, "host_step"):  # a pixel env: frames drawn between jitted physics steps
+        result = host_env_episodes(env, panel, stacked, key, n, False, record=record, groups=panel.runs)
+        if record:
+            result, frames = result
+    else:
+        if record:
+            raise ValueError("record: only an env that steps on the host draws frames")
+        run = jax.jit(lambda p, k: real_env_episodes(env, panel, p, k, n, False, panel.runs))
+        result = jax.device_get(run(stacked, key))
+    fields = [panel.split(np.asarray(x).reshape(-1)) for x in result]
+    played = {name: Episodes(*(f[i] for f in fields)) for i, name in enumerate(names)}
+    return (played, frames) if record else played
+
+
 def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> dict:
     """The `evaluate: real_env` stage: each seed's agent zero-shot in the real env on
     ``params.episodes`` episodes acting greedily (``params.deterministic``) and as many again
@@ -52,32 +83,32 @@ def evaluate_real_env(params: RealEnvEvalParams, ctx, agent: TrainedAgent) -> di
 
     on_host = hasattr(env, "host_step")  # a pixel env: frames drawn between jitted physics steps
 
-    def play(policy: Policy, policy_params: Any, deterministic: bool, seeds: int) -> Episodes:
-        if on_host:
-            return host_env_episodes(env, policy, policy_params, k_eval, params.episodes, deterministic, seeds)
-        evaluate = make_real_env_evaluator(env, policy, params.episodes, deterministic, seeds)
-        return Episodes(*(np.asarray(x) for x in jax.device_get(evaluate(policy_params, k_eval))))
-
     # One key for all: the same start states, so greedy, sampled and the references pair up.
-    greedy = play(agent.policy, agent.params, params.deterministic, agent.seeds)
-    returns, lengths = greedy.returns, greedy.lengths
-    picture = {}
+    # The references have no params: one run each.
+    plays = {"greedy": (agent.policy, agent.params, params.deterministic, agent.seeds)}
+    if params.deterministic:
+        plays["sampled"] = (agent.policy, agent.params, False, agent.seeds)
+    plays["random"] = (RandomPolicy(env.action_spec), None, False, None)
+    if not env.action_spec.discrete:
+        plays["zero"] = (ZeroActionPolicy(env.action_spec), None, True, None)
     run_dir = getattr(ctx, "run_dir", None)
-    if on_host and run_dir is not None and not (Path(run_dir) / EPISODE_GIF).exists():
-        # One real episode on real frames (the first seed's first, as evaluated), to watch.
+    gif = None if run_dir is None else Path(run_dir) / EPISODE_GIF
+    # A pixel env's first greedy episode (the first seed's) is kept on real frames, to watch.
+    record = on_host and gif is not None and not gif.exists()
+    played = play_together(env, plays, params.episodes, k_eval, record=record)
+    if record:
         from powerkit.pictures import write_gif
 
-        _, frames = host_env_episodes(env, agent.policy, agent.params, k_eval, 1, params.deterministic,
-                                      agent.seeds, record=True)
-        write_gif(Path(run_dir) / EPISODE_GIF, frames)
-    if on_host and run_dir is not None and (Path(run_dir) / EPISODE_GIF).exists():
-        picture = {"episode_gif": EPISODE_GIF}
-    sampled_run = greedy if not params.deterministic else play(agent.policy, agent.params, False, agent.seeds)
+        played, frames = played
+        write_gif(gif, frames)
+    greedy = played["greedy"]
+    returns, lengths = greedy.returns, greedy.lengths
+    picture = {"episode_gif": EPISODE_GIF} if on_host and gif is not None and gif.exists() else {}
+    sampled_run = played.get("sampled", greedy)
     sampled, sampled_lengths = sampled_run.returns, sampled_run.lengths
-    # The references have no params: one "seed" each (the host loop takes None as no params).
-    random_run = play(RandomPolicy(env.action_spec), None, False, 1)
+    random_run = played["random"]
     random_returns = np.asarray(random_run.returns).reshape(-1)
-    zero_run = None if env.action_spec.discrete else play(ZeroActionPolicy(env.action_spec), None, True, 1)
+    zero_run = played.get("zero")
     checked = [("the agent's greedy", returns), ("the agent's sampled", sampled), ("a random", random_returns)]
     if zero_run is not None:
         checked.append(("the zero-action", zero_run.returns))
