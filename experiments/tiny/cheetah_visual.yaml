@@ -50,6 +50,8 @@ agent:
 
 evaluate:
   plugin: real_env
-  curve_episodes: 1
+  # 8 = the evaluation's batch (2 episodes x greedy, sampled, random, zero-action): the host
+  # loop's jitted physics step then compiles once for both (~12 s each on 2 cores).
+  curve_episodes: 8
   params:
     episodes: 2

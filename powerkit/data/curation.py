@@ -95,18 +95,22 @@ def collection_plan(quota: int, max_steps: int, num_envs: int = COLLECT_ENVS) ->
 
 
 def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs: int = COLLECT_ENVS,
-                     collect_fn=None, max_rounds: int = 1000) -> dict[str, np.ndarray]:
+                     collect_fn=None, max_rounds: int = 1000, start_fn=None) -> dict[str, np.ndarray]:
     """Whole episodes, in the order they finish, until they hold at least ``quota`` rows.
 
     The envs run in rounds (``collection_plan``: ``num_envs`` envs for ``ceil(quota /
     num_envs)`` steps, or more envs for whole episode lengths) until enough episodes have
     finished; the episode that crosses the quota is kept whole, the unfinished ones are
     dropped. Rows come episode after episode (``links[r]``: row r+1 continues row r's
-    episode), with ``episode`` (0, 1, ... in finishing order) and ``is_start``."""
+    episode), with ``episode`` (0, 1, ... in finishing order) and ``is_start``. ``collect_fn``
+    and ``start_fn``: the jitted round and start, to share across calls (one compile each)."""
     num_envs, round_steps = collection_plan(quota, real_env.max_steps, num_envs)
     if collect_fn is None:
         collect_fn = jax.jit(lambda p, c, k: collect_more(real_env, policy, p, c, k, round_steps))
-    carry, parts = start_collection(real_env, policy, key, num_envs), []
+    if start_fn is None:
+        # Jitted: an eager reset of a Brax env runs its physics init op by op, hundreds of compiles.
+        start_fn = jax.jit(lambda k: start_collection(real_env, policy, k, num_envs))
+    carry, parts = start_fn(key), []
     for r in range(max_rounds):
         carry, rows = collect_fn(params, carry, jax.random.fold_in(key, r + 1))
         rows = jax.device_get(rows)
@@ -219,15 +223,16 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     checkpoints = checkpoints[: params.checkpoints]
 
     quota = math.ceil(params.transitions / len(checkpoints))
-    _, round_steps = collection_plan(quota, env.max_steps, params.collect_envs)
+    collect_envs, round_steps = collection_plan(quota, env.max_steps, params.collect_envs)
     collect_fn = jax.jit(lambda p, c, k: collect_more(env, policy, p, c, k, round_steps, pixel_env is not None))
+    start_fn = jax.jit(lambda k: start_collection(env, policy, k, collect_envs))
     eval_fn = jax.jit(lambda p, k: real_env_episodes(env, policy, p, k, BEHAVIOR_EVAL_EPISODES, False).returns)
     parts, behavior_returns = [], []
     # On slow physics collection is most of the stage (Brax HalfCheetah: minutes per checkpoint).
     progress = ctx.progress_callback("dataset: collecting episodes", len(checkpoints))
     for i, p in enumerate(checkpoints):
         parts.append(collect_episodes(env, policy, p, jax.random.fold_in(k_collect, i), quota,
-                                      num_envs=params.collect_envs, collect_fn=collect_fn))
+                                      num_envs=params.collect_envs, collect_fn=collect_fn, start_fn=start_fn))
         behavior_returns.append(float(np.mean(eval_fn(p, jax.random.fold_in(k_eval, i)))))
         progress(i, {"behavior_return": behavior_returns[-1], "behavior_transitions": len(parts[-1]["obs"])})
     drawn = "" if pixel_env is None else f", drawn as {pixel_env.view.params.size}px frames by the side view"

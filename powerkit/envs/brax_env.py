@@ -46,7 +46,9 @@ class BraxEnv:
     forward_velocity_index: int | None = None
 
     def reset(self, key: jax.Array) -> tuple[jax.Array, BraxEnvState]:
-        physics = self.env.reset(key)
+        # Brax's reset leaves some fields weakly typed (``done``, metrics) that a step makes
+        # strong: a jitted loop fed a fresh reset, then its own output, would compile twice.
+        physics = jax.tree.map(lambda x: jax.lax.convert_element_type(x, jnp.result_type(x)), self.env.reset(key))
         return physics.obs, BraxEnvState(physics, jnp.zeros((), jnp.int32))
 
     def step(self, key: jax.Array, state: BraxEnvState, action: jax.Array):
@@ -210,7 +212,9 @@ def make_brax_env(params: BraxEnvParams, registry=None) -> BraxEnv | PixelBraxEn
     # Brax's actuators take actions in [-1, 1]; observations are unbounded.
     action_spec = ActionSpec(discrete=False, size=int(env.action_size), low=(-1.0,) * env.action_size,
                              high=(1.0,) * env.action_size)
-    obs_shape = (int(env.observation_size),)
+    # Brax's own ``observation_size`` runs a reset eagerly, op by op: hundreds of tiny
+    # compiles (~15 s on 2 cores); its shape alone needs only a trace.
+    obs_shape = tuple(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1:])
     state_env = BraxEnv(
         env_id=params.env_id, backend=params.backend, env=env, obs_shape=obs_shape, action_spec=action_spec,
         obs_scale=ObsScale((0.0,) * obs_shape[0], (1.0,) * obs_shape[0]), max_steps=params.episode_length,

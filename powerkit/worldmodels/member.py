@@ -54,8 +54,10 @@ def init_ensemble(member: WorldModelMember, keys: jax.Array, example: Batch) -> 
     """One member per key, stacked along a leading axis (member ``i`` depends on ``keys[i]`` only).
 
     Vmapped over the keys, with ``example`` closed over (so a member may compute fixed
-    statistics of it with numpy): one program for all members, as training is."""
-    return jax.vmap(lambda key: member.init(key, example))(keys)
+    statistics of it with numpy): one program for all members, as training is. Jitted: run
+    eagerly, every initializer of every layer shape is a compile of its own (~1 s each for a
+    conv net's truncated normals on 2 cores)."""
+    return jax.jit(jax.vmap(lambda key: member.init(key, example)))(keys)
 
 
 def over_members(member: WorldModelMember, fn):
