@@ -17,8 +17,10 @@ from powerkit.registry import load_registry
 NUM_ENVS, STEPS = 16, 200  # 3,200 real transitions per env
 
 
-def random_rollout(env, num_envs: int, steps: int, seed: int = 0):
-    """Random actions in ``num_envs`` batched copies: every BatchStep field, stacked over time."""
+def random_rollout(env, num_envs: int, steps: int, seed: int = 0, vmapped_reference: bool = False):
+    """Random actions in ``num_envs`` batched copies: every BatchStep field, stacked over time.
+    ``vmapped_reference``: also ``vmap(env.step)``'s obs, reward, terminated and truncated
+    from the same state and keys at every step (an eighth field; else None)."""
     batch = GymnaxBatchEnv(env, num_envs)
 
     @jax.jit
@@ -29,9 +31,13 @@ def random_rollout(env, num_envs: int, steps: int, seed: int = 0):
             ka, ks = jax.random.split(k)
             action = env.action_spec.random(ka, num_envs)
             out = batch.step(ks, state, action)
+            ref = None
+            if vmapped_reference:  # the keys batch.step splits for batch_step
+                ref = jax.vmap(env.step)(jax.random.split(ks, num_envs), state, action)
+                ref = (ref[0], ref[2], ref[3], ref[4])
             # The root's x velocity in the physics state the step left (a fresh start's where it ended).
             root_vx = out.state.physics.pipeline_state.qd[:, 0]
-            return out.state, (out.obs, out.reward, out.done, out.truncated, out.final_obs, state.t, root_vx)
+            return out.state, (out.obs, out.reward, out.done, out.truncated, out.final_obs, state.t, root_vx, ref)
 
         _, trace = jax.lax.scan(body, state, jax.random.split(key, steps))
         return obs, trace
@@ -47,7 +53,7 @@ def registry():
 @pytest.fixture(scope="module")
 def hopper_rollout(registry):
     env = make_brax_env(BraxEnvParams(env_id="hopper", episode_length=60), registry)
-    return env, random_rollout(env, NUM_ENVS, STEPS)
+    return env, random_rollout(env, NUM_ENVS, STEPS, vmapped_reference=True)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +71,7 @@ def rollout_of(registry, hopper_rollout):
 
 
 def test_the_adapter_obeys_the_batch_env_contract(hopper_rollout):
-    env, (first_obs, (obs, reward, done, truncated, final_obs, t, _)) = hopper_rollout
+    env, (first_obs, (obs, reward, done, truncated, final_obs, t, _, _)) = hopper_rollout
     assert env.obs_shape == (11,) and env.action_spec.size == 3 and not env.action_spec.discrete
     assert first_obs.shape == (NUM_ENVS, 11) and obs.shape == (STEPS, NUM_ENVS, 11)
     assert reward.shape == done.shape == truncated.shape == (STEPS, NUM_ENVS) and np.isfinite(reward).all()
@@ -82,28 +88,15 @@ def test_the_adapter_obeys_the_batch_env_contract(hopper_rollout):
     assert not np.allclose(obs[done], final_obs[done])
 
 
-def test_batch_step_resets_only_where_needed_and_matches_the_vmapped_step(registry):
+def test_batch_step_resets_only_where_needed_and_matches_the_vmapped_step(hopper_rollout):
     """``BraxEnv.batch_step`` (what every batched caller uses) skips the reset in steps where
     no episode ended; from the same state and keys it returns what ``vmap(step)`` returns."""
-    env = make_brax_env(BraxEnvParams(env_id="hopper", episode_length=30), registry)
-    steps = 70  # past the 30-step limit twice: terminations, truncations, steps where none ended
-
-    @jax.jit
-    def both(key):
-        _, state = jax.vmap(env.reset)(jax.random.split(key, NUM_ENVS))
-
-        def body(state, k):
-            ka, ks = jax.random.split(k)
-            keys, action = jax.random.split(ks, NUM_ENVS), env.action_spec.random(ka, NUM_ENVS)
-            ref, out = jax.vmap(env.step)(keys, state, action), env.batch_step(keys, state, action)
-            return ref[1], ((ref[0], ref[2], ref[3], ref[4]), (out[0], out[2], out[3], out[4]))
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))[1]
-
-    ref, out = jax.tree.map(np.asarray, both(jax.random.PRNGKey(0)))
-    done = ref[2] | ref[3]
-    assert ref[2].any() and ref[3].any() and (~done.any(axis=1)).any()
-    for name, a, b in zip(("obs", "reward", "terminated", "truncated"), out, ref):
+    env, (_, (obs, reward, done, truncated, _, _, _, ref)) = hopper_rollout
+    terminated = done & ~truncated
+    ended = ref[2] | ref[3]
+    # Past the 60-step limit three times: terminations, truncations, steps where none ended.
+    assert ref[2].any() and ref[3].any() and (~ended.any(axis=1)).any()
+    for name, a, b in zip(("obs", "reward", "terminated", "truncated"), (obs, reward, terminated, truncated), ref):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=name)
 
 
@@ -118,7 +111,7 @@ def test_results_name_the_physics(registry):
 
 @pytest.mark.parametrize("env_id", ["hopper", "walker2d", "ant"])
 def test_termination_rule_agrees_with_the_env_on_real_rollouts(rollout_of, env_id):
-    env, (_, (_, _, done, truncated, final_obs, _, _)) = rollout_of(env_id)
+    env, (_, (_, _, done, truncated, final_obs, _, _, _)) = rollout_of(env_id)
     terminated = done & ~truncated
     predicted = np.asarray(env.termination_fn(jnp.asarray(final_obs)))
     assert terminated.sum() > 20 and (~terminated).sum() > 1000  # both sides of the rule are exercised
@@ -132,7 +125,7 @@ def test_the_declared_forward_velocity_dimension_is_the_roots_x_velocity(rollout
     """What a world-model env reports as the body's forward velocity (its predicted
     observation at ``forward_velocity_index``) is, on the real env's own observations, the
     physics state's ``qd[0]`` on every step that did not end an episode."""
-    env, (_, (_, _, done, _, final_obs, _, root_vx)) = rollout_of(env_id)
+    env, (_, (_, _, done, _, final_obs, _, root_vx, _)) = rollout_of(env_id)
     assert np.abs(root_vx).max() > 0.1  # random bodies move
     np.testing.assert_array_equal(final_obs[~done][:, env.forward_velocity_index], root_vx[~done])
 
@@ -141,7 +134,7 @@ def test_halfcheetah_declares_its_forward_velocity_dimension(registry):
     """HalfCheetah's rollouts are the dearest to compile here: its layout (``q[1:]``, then
     ``qd``) is read off one reset instead."""
     env = make_brax_env(BraxEnvParams(env_id="halfcheetah", backend="positional"), registry)
-    physics = env.env.reset(jax.random.PRNGKey(0))
+    physics = jax.jit(env.env.reset)(jax.random.PRNGKey(0))  # eagerly: hundreds of tiny compiles
     assert float(jnp.abs(physics.pipeline_state.qd[0])) > 0  # the reset's velocity noise
     assert physics.obs[env.forward_velocity_index] == physics.pipeline_state.qd[0]
 
