@@ -96,7 +96,9 @@ def test_batch_step_resets_only_where_needed_and_matches_the_vmapped_step(hopper
     ended = ref[2] | ref[3]
     # Past the 60-step limit three times: terminations, truncations, steps where none ended.
     assert ref[2].any() and ref[3].any() and (~ended.any(axis=1)).any()
-    for name, a, b in zip(("obs", "reward", "terminated", "truncated"), (obs, reward, terminated, truncated), ref):
+    # The adapter counts a time limit that coincides with a termination as a termination.
+    expected = (ref[0], ref[1], ref[2], ref[3] & ~ref[2])
+    for name, a, b in zip(("obs", "reward", "terminated", "truncated"), (obs, reward, terminated, truncated), expected):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5, err_msg=name)
 
 
