@@ -98,6 +98,44 @@ def test_a_small_cap_stops_members_that_still_improve(small_cartpole_split):
     assert all(set(r) == {"step", "train_minibatch_loss", "val_loss"} for r in history)
 
 
+def test_bootstrap_gives_each_member_its_own_resample_for_every_epoch():
+    """Without bootstrap an epoch is a permutation of the split per member; with it, a
+    permutation of the member's own resample (with replacement), the same one every epoch."""
+    n, batch = 1000, 100
+    keys = wm_train.member_keys_for(jax.random.PRNGKey(3), 3)[1]
+    plain = np.asarray(wm_train._epoch_batches(keys, 0, n, batch))  # [10, 3, 100]
+    assert plain.shape == (10, 3, 100)
+    for m in range(3):
+        assert sorted(plain[:, m].ravel()) == list(range(n))
+    epochs = [np.asarray(wm_train._epoch_batches(keys, e, n, batch, bootstrap=True)) for e in (0, 1)]
+    resamples = np.asarray(wm_train.bootstrap_rows(keys, n))
+    for m in range(3):
+        first, second = (np.sort(e[:, m].ravel()) for e in epochs)
+        np.testing.assert_array_equal(first, np.sort(resamples[m]))  # the member's resample, all of it
+        np.testing.assert_array_equal(first, second)  # the same resample in every epoch
+        assert not np.array_equal(epochs[0][:, m], epochs[1][:, m])  # in a new order
+        assert 0.55 < len(np.unique(first)) / n < 0.71  # ~63% of the rows: 1 - 1/e
+    assert len({tuple(np.sort(r)) for r in resamples}) == 3  # every member its own
+
+
+def test_bootstrap_is_a_training_param_that_changes_the_members(small_cartpole_split):
+    """``bootstrap`` reaches training: the same keys train other members with it than without."""
+    from powerkit.envs.spaces import ActionSpec
+    from powerkit.worldmodels.mlp import MLPMember
+
+    train, val = small_cartpole_split
+    member = MLPMember((4,), ActionSpec(discrete=True, size=2), (16,))
+    init_keys, data_keys = wm_train.member_keys_for(jax.random.PRNGKey(0), 2)
+    example = train.batch(np.arange(len(train)))
+    trained = {}
+    for bootstrap in (False, True):
+        cfg = MLPWorldModelParams(hidden_sizes=[16], batch_size=256, max_steps=1, eval_every=1, bootstrap=bootstrap)
+        trained[bootstrap] = wm_train.train_members(member, cfg, train, val, example, init_keys, data_keys)[0]
+    w = {b: np.asarray(p.layers[0]["w"]) for b, p in trained.items()}
+    assert np.all(np.isfinite(w[True]))
+    assert not np.allclose(w[True], w[False])
+
+
 def test_eval_every_is_rounded_to_whole_epochs(small_cartpole_split):
     """eval_every is rounded to whole epochs of the training split."""
     # eval_every = 2.6 epochs of minibatches: a measurement every 3 epochs.

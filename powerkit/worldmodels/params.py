@@ -44,6 +44,10 @@ class EnsembleTrainingParams(Params):
     min_improvement: float = Field(
         1e-3, ge=0, lt=1, description="A validation loss counts as an improvement when it is below the "
         "best so far × (1 - this).")
+    bootstrap: bool = Field(
+        False, description="Each member trains on its own resample of the training split, drawn with "
+        "replacement (PETS, MBPO): members then differ where the data is thin, not only by their inits "
+        "and data orders. The validation split and the normalisers are the same for every member.")
     val_fraction: float = Field(
         0.1, gt=0, lt=1, description="Fraction of the episodes held out for validation (split by episode, "
         "so neighbouring steps of one episode never sit on both sides).")

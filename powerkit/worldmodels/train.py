@@ -179,11 +179,25 @@ def _step_all(member: WorldModelMember, tx: optax.GradientTransformation) -> Cal
     return over_members(member, step_member)
 
 
-def _epoch_batches(member_keys, epoch_idx, n_train: int, batch_size: int) -> jax.Array:
-    """``[n_batches, M, B]`` row indices: each member its own permutation of the split."""
+# fold_in stream of a member's data key that no epoch index reaches: its bootstrap resample.
+_BOOTSTRAP_STREAM = 2**31 - 1
+
+
+def bootstrap_rows(member_keys, n_train: int) -> jax.Array:
+    """``[M, n_train]``: each member's resample of the split's rows, with replacement, fixed for
+    the whole of its training."""
+    return jax.vmap(lambda k: jax.random.randint(jax.random.fold_in(k, _BOOTSTRAP_STREAM), (n_train,), 0,
+                                                  n_train))(member_keys)
+
+
+def _epoch_batches(member_keys, epoch_idx, n_train: int, batch_size: int, bootstrap: bool = False) -> jax.Array:
+    """``[n_batches, M, B]`` row indices: each member its own permutation of the split (or, with
+    ``bootstrap``, of its own resample of it)."""
     n_batches = n_train // batch_size
     keys = jax.vmap(lambda k: jax.random.fold_in(k, epoch_idx))(member_keys)
     perms = jax.vmap(lambda k: jax.random.permutation(k, n_train))(keys)
+    if bootstrap:
+        perms = jnp.take_along_axis(bootstrap_rows(member_keys, n_train), perms, axis=1)
     return perms[:, : n_batches * batch_size].reshape(-1, n_batches, batch_size).swapaxes(0, 1)
 
 
@@ -193,7 +207,7 @@ def _check_batches(batch_size: int, n_train: int) -> None:
 
 
 def make_host_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch_size: int,
-                    n_train: int) -> Callable:
+                    n_train: int, bootstrap: bool = False) -> Callable:
     """An epoch fed from host memory: the same minibatches as ``make_epoch``, each gathered
     on the host and stepped by one jitted program (for frames too large for the device).
 
@@ -204,11 +218,11 @@ def make_host_epoch(member: WorldModelMember, tx: optax.GradientTransformation, 
     either way."""
     _check_batches(batch_size, n_train)
     step_all = jax.jit(_step_all(member, tx))
-    batches_fn = jax.jit(_epoch_batches, static_argnums=(2, 3))
+    batches_fn = jax.jit(_epoch_batches, static_argnums=(2, 3, 4))
     one_at_a_time = bool(getattr(member, "map_members", False))
 
     def epoch(params, opt_state, member_keys, epoch_idx, data: HostRows):
-        batches = np.asarray(batches_fn(member_keys, epoch_idx, n_train, batch_size))  # [n, M, B]
+        batches = np.asarray(batches_fn(member_keys, epoch_idx, n_train, batch_size, bootstrap))  # [n, M, B]
         reported = []
         if not one_at_a_time:
             for idx in batches:
@@ -231,13 +245,14 @@ def make_host_epoch(member: WorldModelMember, tx: optax.GradientTransformation, 
     return epoch
 
 
-def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch_size: int, n_train: int) -> Callable:
+def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch_size: int, n_train: int,
+               bootstrap: bool = False) -> Callable:
     """A pure epoch over all members: ``(params, opt_state, member_keys, epoch, data) -> ...``."""
     _check_batches(batch_size, n_train)
     step_all = _step_all(member, tx)
 
     def epoch(params, opt_state, member_keys, epoch_idx, data: DeviceRows | EncodedRows):
-        batches = _epoch_batches(member_keys, epoch_idx, n_train, batch_size)
+        batches = _epoch_batches(member_keys, epoch_idx, n_train, batch_size, bootstrap)
 
         def body(carry, idx):  # idx [M, B]: each member its own minibatch
             params, opt_state = carry
@@ -364,7 +379,7 @@ def make_segment(member: WorldModelMember, tx: optax.GradientTransformation, cfg
     n_batches = train.size // cfg.batch_size
     epochs = max(1, round(cfg.eval_every / max(n_batches, 1)))
     if host:
-        epoch_fn = make_host_epoch(member, tx, cfg.batch_size, train.size)
+        epoch_fn = make_host_epoch(member, tx, cfg.batch_size, train.size, cfg.bootstrap)
 
         def segment(params, opt_state, keys, first_epoch, data):
             losses = []
@@ -374,7 +389,7 @@ def make_segment(member: WorldModelMember, tx: optax.GradientTransformation, cfg
             return params, opt_state, jnp.stack(losses).mean(0)
 
         return segment, epochs, epochs * n_batches
-    epoch_fn = make_epoch(member, tx, cfg.batch_size, train.size)
+    epoch_fn = make_epoch(member, tx, cfg.batch_size, train.size, cfg.bootstrap)
 
     def device_segment(params, opt_state, keys, first_epoch, data):
         def body(carry, e):
