@@ -39,6 +39,10 @@
 # (agent.params.ent_coef=0.003 agent.params.max_grad_norm=1.0, 100-step episodes, 5 seeds)
 # the online PPO rose to 1,716.9 and POWER fell to -63.8 (0.13x; the agents exploit the
 # members), and entropy 0.03 gave 384.4 (docs/results.md, 2026-12-21, second sitting).
+# Two model levers, 100-step episodes, 5 seeds (2026-12-21, fourth sitting; online PPO 1,298.8):
+# world_model.params.bootstrap=true 117.3 [-218.2, 462.9] (0.30x); batch_size=1024 lr=2e-3
+# max_steps=80000 (3.2x the samples, val 0.035-0.044) 368.2 [-251.0, 711.9] (0.45x). Neither
+# is adopted: every member still imagines the agents faster than they run.
 name: halfcheetah
 seed: 0
 
