@@ -120,6 +120,25 @@ def test_collect_episodes_drops_every_unfinished_episode():
     assert rows["truncated"].sum() == 2 and len(rows["obs"]) == 40
 
 
+def test_first_returns_are_each_envs_first_episode_and_leave_the_rows_alone():
+    """The behaviour return comes from the collection: one first episode per env, from reset,
+    the long ones waited for, and the rows kept are the ones collected without it."""
+    from powerkit.data.curation import start_collection
+
+    # 8 envs, quota 8: rounds of 1 step, so the quota is met by short (4-step) episodes well
+    # before the long (10-step) ones end; those must still count, once each.
+    env, key = CounterEnv(max_steps=10), jax.random.PRNGKey(3)
+    rows, first = collect_episodes(env, ZeroPolicy(), None, key, 8, num_envs=8, first_returns=True)
+    short = np.asarray(start_collection(env, ZeroPolicy(), key, 8)[0][:, 1]).astype(bool)
+    assert short.any() and not short.all()
+    np.testing.assert_array_equal(first, np.where(short, 4.0, 10.0))  # a reward of 1 per step
+    alone = collect_episodes(env, ZeroPolicy(), None, key, 8, num_envs=8)
+    assert alone.keys() == rows.keys()
+    for k in rows:
+        np.testing.assert_array_equal(alone[k], rows[k])
+    assert (np.diff(np.flatnonzero(rows["is_start"])) == 4).all()  # only short episodes met the quota
+
+
 def test_collect_episodes_without_any_end_is_a_clear_error():
     """Episodes that never end within the rounds allowed give an error that says so."""
     # An env whose episodes never end within the rounds allowed: an error that says so.

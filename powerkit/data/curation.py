@@ -23,10 +23,8 @@ from powerkit.data.params import CuratedDatasetParams
 from powerkit.data.transitions import Transitions, frames_once
 from powerkit.envs.base import batch_step
 from powerkit.errors import PowerkitError
-from powerkit.evaluate.episodes import real_env_episodes
 
 COLLECT_ENVS = 64
-BEHAVIOR_EVAL_EPISODES = 32
 ROW_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
 
 
@@ -95,7 +93,8 @@ def collection_plan(quota: int, max_steps: int, num_envs: int = COLLECT_ENVS) ->
 
 
 def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs: int = COLLECT_ENVS,
-                     collect_fn=None, max_rounds: int = 1000, start_fn=None) -> dict[str, np.ndarray]:
+                     collect_fn=None, max_rounds: int = 1000, start_fn=None, first_returns: bool = False
+                     ) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], np.ndarray]:
     """Whole episodes, in the order they finish, until they hold at least ``quota`` rows.
 
     The envs run in rounds (``collection_plan``: ``num_envs`` envs for ``ceil(quota /
@@ -103,7 +102,13 @@ def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs
     finished; the episode that crosses the quota is kept whole, the unfinished ones are
     dropped. Rows come episode after episode (``links[r]``: row r+1 continues row r's
     episode), with ``episode`` (0, 1, ... in finishing order) and ``is_start``. ``collect_fn``
-    and ``start_fn``: the jitted round and start, to share across calls (one compile each)."""
+    and ``start_fn``: the jitted round and start, to share across calls (one compile each).
+
+    ``first_returns``: also the return of every env's first episode (``[envs]``), the
+    policy's return measured without another program: each starts from reset, one per env,
+    so long episodes count as often as short ones (the kept episodes, which come in the
+    order they finish, favour short ones). Rounds go on until every env has finished one;
+    the rows returned are the same as without it."""
     num_envs, round_steps = collection_plan(quota, real_env.max_steps, num_envs)
     if collect_fn is None:
         collect_fn = jax.jit(lambda p, c, k: collect_more(real_env, policy, p, c, k, round_steps))
@@ -119,9 +124,14 @@ def collect_episodes(real_env, policy: Policy, params, key, quota: int, num_envs
         rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         episodes = complete_episodes(rows)
         lengths = np.cumsum([e - s + 1 for e, _, s in episodes])
-        if len(lengths) and lengths[-1] >= quota:
-            keep = episodes[: int(np.searchsorted(lengths, quota)) + 1]
-            return _episode_rows(rows, keep)
+        ended = rows["terminated"] | rows["truncated"]
+        if len(lengths) and lengths[-1] >= quota and (not first_returns or ended.any(0).all()):
+            keep = _episode_rows(rows, episodes[: int(np.searchsorted(lengths, quota)) + 1])
+            if not first_returns:
+                return keep
+            first_end = ended.argmax(0)  # [envs]: the step each env's first episode ended
+            before = np.arange(len(ended))[:, None] <= first_end[None]
+            return keep, (np.asarray(rows["reward"], np.float64) * before).sum(0)
     raise PowerkitError(f"dataset: {max_rounds} rounds of {round_steps} steps finished fewer than {quota} "
                         f"transitions of whole episodes on {real_env.env_id}; does the env have a time limit?")
 
@@ -201,7 +211,7 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     # A pixel env: the behaviour policy sees states; the dataset holds the frames drawn from them.
     pixel_env = ctx.env if getattr(ctx.env, "state_env", None) is not None else None
     env = pixel_env.state_env if pixel_env is not None else ctx.env
-    k_ppo, k_collect, k_eval, k_shuffle = jax.random.split(ctx.key, 4)
+    k_ppo, k_collect, _, k_shuffle = jax.random.split(ctx.key, 4)
     ppo_cfg = params.ppo
     network = build_network(ppo_cfg, env, registry=getattr(ctx, "registry", None))
     policy = ActorCriticPolicy(network)
@@ -211,7 +221,12 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     cfg = ppo_cfg.model_copy(update={"log_chunks": max(1, params.checkpoints - 1)})
     batch_env = GymnaxBatchEnv(env, cfg.num_envs)
     init, _ = make_ppo(cfg, batch_env, network)
-    checkpoints = [jax.jit(init)(k_ppo, batch_env.params).params]
+    # Trained on: the same program as train_ppo's init (one compile). Not trained: only the
+    # params, so XLA drops the env reset init also does (on Brax a compile of ~15 s).
+    if params.checkpoints > 1:
+        checkpoints = [jax.jit(init)(k_ppo, batch_env.params).params]
+    else:
+        checkpoints = [jax.jit(lambda k, p: init(k, p).params)(k_ppo, batch_env.params)]
     if params.checkpoints > 1:
         progress = ctx.progress_callback("dataset: behaviour PPO", params.checkpoints - 1)
 
@@ -226,14 +241,17 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     collect_envs, round_steps = collection_plan(quota, env.max_steps, params.collect_envs)
     collect_fn = jax.jit(lambda p, c, k: collect_more(env, policy, p, c, k, round_steps, pixel_env is not None))
     start_fn = jax.jit(lambda k: start_collection(env, policy, k, collect_envs))
-    eval_fn = jax.jit(lambda p, k: real_env_episodes(env, policy, p, k, BEHAVIOR_EVAL_EPISODES, False).returns)
     parts, behavior_returns = [], []
     # On slow physics collection is most of the stage (Brax HalfCheetah: minutes per checkpoint).
     progress = ctx.progress_callback("dataset: collecting episodes", len(checkpoints))
     for i, p in enumerate(checkpoints):
-        parts.append(collect_episodes(env, policy, p, jax.random.fold_in(k_collect, i), quota,
-                                      num_envs=params.collect_envs, collect_fn=collect_fn, start_fn=start_fn))
-        behavior_returns.append(float(np.mean(eval_fn(p, jax.random.fold_in(k_eval, i)))))
+        # The behaviour return: the mean of each collecting env's first episode, from the
+        # collection itself (a separate evaluation was one more physics program to compile and run).
+        rows, first = collect_episodes(env, policy, p, jax.random.fold_in(k_collect, i), quota,
+                                       num_envs=params.collect_envs, collect_fn=collect_fn, start_fn=start_fn,
+                                       first_returns=True)
+        parts.append(rows)
+        behavior_returns.append(float(np.mean(first)))
         progress(i, {"behavior_return": behavior_returns[-1], "behavior_transitions": len(parts[-1]["obs"])})
     drawn = "" if pixel_env is None else f", drawn as {pixel_env.view.params.size}px frames by the side view"
     dataset = episodes_to_transitions(

@@ -24,7 +24,9 @@ class DatasetParams(Params):
 
 class CuratedDatasetParams(DatasetParams):
     """Paper §4.1: PPO in the real env, checkpoints from random to converged, whole episodes
-    from each (every recorded episode runs to its termination or time limit)."""
+    from each (every recorded episode runs to its termination or time limit). A checkpoint's
+    behaviour return (``behavior_returns``) is the mean of each collecting env's first
+    episode, with sampled actions as collected."""
 
     transitions: int = Field(
         100_000, ge=100, description="Transitions to collect: each checkpoint's equal share is filled with "
