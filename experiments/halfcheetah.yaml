@@ -43,6 +43,14 @@
 # world_model.params.bootstrap=true 117.3 [-218.2, 462.9] (0.30x); batch_size=1024 lr=2e-3
 # max_steps=80000 (3.2x the samples, val 0.035-0.044) 368.2 [-251.0, 711.9] (0.45x). Neither
 # is adopted: every member still imagines the agents faster than they run.
+# The behaviour PPO with the online GRU PPO's optimiser settings (lr 1e-3, 64-step rollouts,
+# 4 epochs x 4 minibatches, width 128; was lr 3e-4, 128 steps, 10 x 8, width 64), same 1.5M
+# steps (2026-12-21, fifth sitting): it plateaus near 950 from 0.9M steps (the old settings were
+# still climbing at 766), behaviour returns -365.5 ... 1,170.4 (median 685.2). On that data,
+# 5 seeds: IQM 920.7 [-135.9, 1,314.9] with 100-step imagined episodes (0.73x the online PPO's
+# 1,298.8 from random; 0.78x with its random return) and 751.8 [-392.7, 1,568.9] at full length
+# (0.63x / 0.68x): the best yet, short of 0.8x. Stages: dataset 1,511 s, world models 1,178 s
+# (all five at the 100k cap, still improving), agent 455 s, evaluate 133 s.
 name: halfcheetah
 seed: 0
 
@@ -56,13 +64,14 @@ dataset:
   params:
     transitions: 1000000       # Table 1: 2e6
     checkpoints: 10
-    ppo:
+    ppo:                       # the online GRU PPO's optimiser settings (2026-12-21, fifth sitting)
       total_timesteps: 1500000
       num_envs: 32
-      num_steps: 128
-      update_epochs: 10
-      num_minibatches: 8
-      lr: 3.0e-4
+      num_steps: 64
+      update_epochs: 4
+      num_minibatches: 4
+      lr: 1.0e-3
+      hidden_size: 128
 
 world_model:
   plugin: mlp

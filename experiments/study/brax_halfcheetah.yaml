@@ -19,6 +19,9 @@
 # stay below random. 2026-12-21 (the dataset, ensemble and online cell made again; not the
 # same numbers): dr at 100% -300.9 [-712.1, 145.7] with full-length imagined episodes, 487.7
 # [-470.0, 983.8] with 100-step ones (the extra include cell; 0.47x), online 1,397.3.
+# 2026-12-21 (fifth sitting): the behaviour PPO takes the online PPO's optimiser settings (its
+# data then reaches 1,170.4); dr at 100%, 5 seeds: 920.7 with 100-step episodes (0.73x), 751.8 at
+# full length (0.63x), against the online PPO's 1,298.8.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
@@ -35,13 +38,14 @@ dataset:
   params:
     transitions: 1000000       # Table 1: 2e6
     checkpoints: 10
-    ppo:
+    ppo:                       # the online GRU PPO's optimiser settings (2026-12-21, fifth sitting)
       total_timesteps: 1500000
       num_envs: 32
-      num_steps: 128
-      update_epochs: 10
-      num_minibatches: 8
-      lr: 3.0e-4
+      num_steps: 64
+      update_epochs: 4
+      num_minibatches: 4
+      lr: 1.0e-3
+      hidden_size: 128
 
 world_model:
   plugin: mlp
