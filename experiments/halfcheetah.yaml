@@ -49,7 +49,8 @@
 # still climbing at 766), behaviour returns -365.5 ... 1,170.4 (median 685.2). On that data,
 # 5 seeds: IQM 920.7 [-135.9, 1,314.9] with 100-step imagined episodes (0.73x the online PPO's
 # 1,298.8 from random; 0.78x with its random return) and 751.8 [-392.7, 1,568.9] at full length
-# (0.63x / 0.68x): the best yet, short of 0.8x. Stages: dataset 1,511 s, world models 1,178 s
+# (0.63x / 0.68x); at 10 seeds the 100-step IQM is 639.9 [-52.1, 1,210.5] (0.58x: a third of
+# the agents fail, the rest match the online PPO): the best yet, short of 0.8x. Stages: dataset 1,511 s, world models 1,178 s
 # (all five at the 100k cap, still improving), agent 455 s, evaluate 133 s.
 name: halfcheetah
 seed: 0

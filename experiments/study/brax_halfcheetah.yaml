@@ -20,8 +20,8 @@
 # same numbers): dr at 100% -300.9 [-712.1, 145.7] with full-length imagined episodes, 487.7
 # [-470.0, 983.8] with 100-step ones (the extra include cell; 0.47x), online 1,397.3.
 # 2026-12-21 (fifth sitting): the behaviour PPO takes the online PPO's optimiser settings (its
-# data then reaches 1,170.4); dr at 100%, 5 seeds: 920.7 with 100-step episodes (0.73x), 751.8 at
-# full length (0.63x), against the online PPO's 1,298.8.
+# data then reaches 1,170.4); dr at 100%: 920.7 with 100-step episodes (0.73x, 5 seeds; 639.9,
+# 0.58x, at 10), 751.8 at full length (0.63x, 5 seeds), against the online PPO's 1,298.8.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
