@@ -221,13 +221,13 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     cfg = ppo_cfg.model_copy(update={"log_chunks": max(1, params.checkpoints - 1)})
     batch_env = GymnaxBatchEnv(env, cfg.num_envs)
     init, _ = make_ppo(cfg, batch_env, network)
-    # Trained on: the same program as train_ppo's init (one compile). Not trained: only the
-    # params, so XLA drops the env reset init also does (on Brax a compile of ~15 s).
-    if params.checkpoints > 1:
-        checkpoints = [jax.jit(init)(k_ppo, batch_env.params).params]
-    else:
+    if params.checkpoints == 1:
+        # Nothing trained: only the params, so XLA drops the env reset init also does (on
+        # Brax a compile of ~15 s).
         checkpoints = [jax.jit(lambda k, p: init(k, p).params)(k_ppo, batch_env.params)]
-    if params.checkpoints > 1:
+    else:
+        # The same program as train_ppo's init: one compile for both.
+        checkpoints = [jax.jit(init)(k_ppo, batch_env.params).params]
         progress = ctx.progress_callback("dataset: behaviour PPO", params.checkpoints - 1)
 
         def keep(i, plan, summary, state):
