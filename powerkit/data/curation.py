@@ -211,6 +211,7 @@ def curate_dataset(params: CuratedDatasetParams, ctx) -> Transitions:
     # A pixel env: the behaviour policy sees states; the dataset holds the frames drawn from them.
     pixel_env = ctx.env if getattr(ctx.env, "state_env", None) is not None else None
     env = pixel_env.state_env if pixel_env is not None else ctx.env
+    # Four keys still (the third was the behaviour evaluation's): the same rows as before it went.
     k_ppo, k_collect, _, k_shuffle = jax.random.split(ctx.key, 4)
     ppo_cfg = params.ppo
     network = build_network(ppo_cfg, env, registry=getattr(ctx, "registry", None))
