@@ -22,6 +22,8 @@
 # 2026-12-21 (fifth sitting): the behaviour PPO takes the online PPO's optimiser settings (its
 # data then reaches 1,170.4); dr at 100%: 920.7 with 100-step episodes (0.73x, 5 seeds; 639.9,
 # 0.58x, at 10), 751.8 at full length (0.63x, 5 seeds), against the online PPO's 1,298.8.
+# 2026-12-21 (sixth sitting): a 200k-step cap instead of 100k fits the members better (0.036-0.041)
+# and transfers worse (225.2, 0.32x at 5 seeds); the cap stays.
 #
 #   powerkit run experiments/study/brax_hopper.yaml experiments/study/brax_halfcheetah.yaml \
 #     --out runs/brax --report
@@ -86,6 +88,9 @@ sweep:
     - {sampler.plugin: dr, dataset.params.ratio: 100, evaluate.seeds: 5}
     # The same with 100-step imagined episodes (truncated, bootstrapped): the best of the
     # horizons measured on 2026-12-21 (docs/results.md); Algorithm 1's full length stays the default.
-    - {sampler.plugin: dr, dataset.params.ratio: 100, evaluate.seeds: 5, world_model.episode_steps: 100}
+    # 10 seeds: about a third of HalfCheetah's agents fail (a pose the real cheetah cannot leave,
+    # which every member lets it run from), so 5 seeds' IQM swings with the draw (0.73x on seeds
+    # 0-4, 0.58x on 0-9, sixth sitting).
+    - {sampler.plugin: dr, dataset.params.ratio: 100, evaluate.seeds: 10, world_model.episode_steps: 100}
     # The online baseline: the same agent and budget in the real env (no dataset, models or sampler).
     - {agent.plugin: ppo_online, sampler.plugin: dr, dataset.params.ratio: 100}
