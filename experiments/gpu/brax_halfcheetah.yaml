@@ -40,8 +40,11 @@ world_model:
   # after a reset (the cheetah dropping onto the ground, 3% of rows), where episode starts
   # would put every imagined episode (open-loop error by episode step, docs/results.md).
   start_states: all
+  # Table 2's HalfCheetah model, 10 hidden layers of 256: on the CPU the 3 x 200 members underfit
+  # (Table 3: 20x the paper's train error at 100%) and every member lets the agents run out of
+  # poses the real cheetah cannot leave (docs/results.md, sixth sitting); this is the lever left.
   params:
-    hidden_sizes: [256, 256, 256, 256]
+    hidden_sizes: [256, 256, 256, 256, 256, 256, 256, 256, 256, 256]
     max_steps: 500000
 
 sampler:
