@@ -15,7 +15,7 @@ from powerkit.envs.params import BraxEnvParams, GymnaxEnvParams
 from powerkit.evaluate.params import RealEnvEvalParams
 from powerkit.hookspecs import hookimpl
 from powerkit.samplers import params as sampler_params
-from powerkit.worldmodels.params import ConvWorldModelParams, MLPWorldModelParams
+from powerkit.worldmodels.params import ConvWorldModelParams, LatentConvWorldModelParams, MLPWorldModelParams
 
 
 @hookimpl
@@ -60,6 +60,12 @@ def powerkit_register(registry) -> None:
         "world_model", "conv", params=ConvWorldModelParams,
         factory="powerkit.worldmodels.conv:make_conv_world_model",
         description="An ensemble of convolutional models over stacks of frames (encoder, dynamics, decoder, reward).",
+    )
+    registry.add(
+        "world_model", "conv_latent", params=LatentConvWorldModelParams,
+        factory="powerkit.worldmodels.latent:make_latent_world_model",
+        description="Convolutional models that step a latent state (encode once, decode each step), "
+                    "trained on multi-step windows.",
     )
     for name, params, factory, description in [
         ("dr", sampler_params.DRParams, "dr:make_dr", "Domain randomisation: a uniformly random member per episode."),

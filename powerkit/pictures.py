@@ -28,7 +28,7 @@ def open_loop_frames(member, params, data, horizons=OPEN_LOOP_HORIZONS) -> tuple
     import jax
     import jax.numpy as jnp
 
-    from powerkit.worldmodels.member import over_members
+    from powerkit.worldmodels.member import open_loop
     from powerkit.worldmodels.train import episode_windows
 
     horizons = sorted(horizons)
@@ -41,13 +41,8 @@ def open_loop_frames(member, params, data, horizons=OPEN_LOOP_HORIZONS) -> tuple
     start = jnp.asarray(data.observe(data.obs_index[window[:1]]), jnp.float32)  # [1, H, W, 3k]
     actions = jnp.asarray(data.action[window])[:, None]  # [T, 1, ...]
 
-    def one(p):
-        def step(obs, action):
-            next_obs, _, _ = member.apply(p, obs, action)
-            return next_obs, next_obs[..., -3:]
-        return jax.lax.scan(step, start, actions)[1][:, 0]  # [T, h, w, 3]
-
-    predicted = np.asarray(jax.jit(over_members(member, one))(params))  # [M, T, h, w, 3]
+    # [M, T, h, w, 3]: the newest frame of each step's predicted stack
+    predicted = np.asarray(jax.jit(lambda p: open_loop(member, p, start, actions)[:, :, 0, ..., -3:])(params))
     at = [h - 1 for h in horizons]
     real = data.frames[data.next_index[window[at]]]
     return horizons, real, np.clip(np.round(predicted[:, at]), 0, 255).astype(np.uint8)

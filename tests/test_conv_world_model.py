@@ -156,7 +156,10 @@ def test_an_ensemble_too_large_for_memory_is_refused_up_front_with_the_estimate(
 
     member = tiny()
     example = fitting_example(member, rising_cheetah)
-    assert example.obs.shape[0] == 2 and len(example.reward) == len(rising_cheetah)  # no stack per row
+    from powerkit.worldmodels.train import FITTING_STACKS
+
+    assert example.obs.shape[0] == FITTING_STACKS < len(rising_cheetah)  # no stack per row
+    assert len(example.reward) == len(rising_cheetah)
     keys, data_keys = member_keys_for(jax.random.PRNGKey(0), 2)
     tx = optax.adam(1e-3)
     small, large = (training_step_bytes(member, tx, example, keys, b) for b in (4, 64))

@@ -49,8 +49,7 @@ def make_members_episodes(env: WorldModelEnv, policy: Policy, episodes: int, det
     program (``make_member_episodes``) called once per member."""
     play = make_member_episodes(env, policy, episodes, deterministic)
     params = env.default_params
-    members = [params._replace(ensemble=jax.tree.map(lambda p: jnp.asarray(p)[m:m + 1], params.ensemble))
-               for m in range(env.num_members)]
+    members = [params.member_slice(m) for m in range(env.num_members)]
 
     def evaluate(policy_params, key):
         keys = jax.random.split(key, env.num_members)

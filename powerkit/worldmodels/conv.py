@@ -44,6 +44,27 @@ def _depth_to_space(x: jax.Array, s: int) -> jax.Array:
     return x.reshape(*lead, h * s, w * s, c // (s * s))
 
 
+def encode_frames(x: jax.Array, channels: tuple[int, ...]) -> jax.Array:
+    """The encoder's 3x3 stride-2 convolutions (call inside a compact module): ``[B, H, W, C]``
+    -> ``[B, H/8, W/8, channels[-1]]``."""
+    for c in channels:
+        x = nn.relu(Conv(c, (3, 3), strides=(2, 2), padding="SAME")(x))
+    return x
+
+
+def decode_frame(z: jax.Array, h: int, w: int, channels: int, decoder: str) -> jax.Array:
+    """The decoder (call inside a compact module): features ``[B, F]`` -> a dense map at
+    ``h x w`` (1/8 of the frame), upsampled 4x then 2x to ``[B, 8h, 8w, 3]``."""
+    c = channels
+    y = nn.relu(nn.Dense(h * w * c)(z)).reshape(-1, h, w, c)
+    first, second = DECODER_STRIDES
+    if decoder == "transposed":
+        y = nn.relu(nn.ConvTranspose(c, (2 * first, 2 * first), strides=(first, first), padding="SAME")(y))
+        return nn.ConvTranspose(3, (2 * second, 2 * second), strides=(second, second), padding="SAME")(y)
+    y = nn.relu(_depth_to_space(Conv(first * first * c, (3, 3), padding="SAME")(y), first))
+    return _depth_to_space(Conv(second * second * 3, (3, 3), padding="SAME")(y), second)
+
+
 class ConvNet(nn.Module):
     """Frames ``[B, H, W, 3k]`` in [0, 1] and action features ``[B, A]`` -> (Δ next frame
     ``[B, H, W, 3]``, normalised reward ``[B]``)."""
@@ -56,23 +77,13 @@ class ConvNet(nn.Module):
 
     @nn.compact
     def __call__(self, frames: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = frames
-        for c in self.encoder_channels:
-            x = nn.relu(Conv(c, (3, 3), strides=(2, 2), padding="SAME")(x))
+        x = encode_frames(frames, self.encoder_channels)
         h, w = x.shape[-3], x.shape[-2]
         z = jnp.concatenate([x.reshape(x.shape[0], -1), action], -1)
         for width in self.dynamics_hidden:
             z = nn.relu(nn.Dense(width)(z))
         reward = nn.Dense(1)(nn.relu(nn.Dense(self.reward_hidden)(z)))[..., 0]
-        c = self.decoder_channels
-        y = nn.relu(nn.Dense(h * w * c)(z)).reshape(-1, h, w, c)
-        first, second = DECODER_STRIDES
-        if self.decoder == "transposed":
-            y = nn.relu(nn.ConvTranspose(c, (2 * first, 2 * first), strides=(first, first), padding="SAME")(y))
-            delta = nn.ConvTranspose(3, (2 * second, 2 * second), strides=(second, second), padding="SAME")(y)
-        else:
-            y = nn.relu(_depth_to_space(Conv(first * first * c, (3, 3), padding="SAME")(y), first))
-            delta = _depth_to_space(Conv(second * second * 3, (3, 3), padding="SAME")(y), second)
+        delta = decode_frame(z, h, w, self.decoder_channels, self.decoder)
         return delta, reward
 
 

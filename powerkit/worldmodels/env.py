@@ -21,19 +21,28 @@ from powerkit.envs.spaces import ObsScale
 from powerkit.errors import PowerkitError
 from powerkit.samplers.base import LevelScores, Sampler
 from powerkit.samplers.scores import as_score
-from powerkit.worldmodels.member import WorldModelMember, num_members, predict_gathered, predict_member
-from powerkit.worldmodels.routing import group_capacity
+from powerkit.worldmodels.member import (WorldModelMember, has_latent, member_params, num_members, predict_gathered,
+                                         start_latents, step_gathered, step_member)
+from powerkit.worldmodels.routing import group_capacity, route_members
 
 
 class WorldModelEnvParams(NamedTuple):
     ensemble: Any  # the members' params, stacked
     start_obs: jax.Array  # [S, *obs_shape] episode starts from the dataset
+    # [M, S, D]: each member's latent of each start (members with a latent only; else None).
+    start_latent: Any = None
+
+    def member_slice(self, member: int) -> WorldModelEnvParams:
+        """These params with the ensemble cut to member ``member`` alone (``[1, ...]`` leaves)."""
+        cut = lambda tree: jax.tree.map(lambda p: jnp.asarray(p)[member:member + 1], tree)
+        return self._replace(ensemble=cut(self.ensemble), start_latent=cut(self.start_latent))
 
 
 class WorldModelState(NamedTuple):
     obs: jax.Array
     member: jax.Array  # the level this env is in now
     time: jax.Array
+    latent: Any = None  # the member's state, for members that carry one (else None)
 
 
 class WorldModelEnv:
@@ -55,6 +64,8 @@ class WorldModelEnv:
                                 "termination head is not available yet")
         self.member = member
         self.action_spec = member.action
+        if has_latent(member) and params.start_latent is None:
+            params = params._replace(start_latent=start_latents(member, params.ensemble, params.start_obs))
         self._params = params
         self.termination_fn = termination_fn
         self.max_steps = max_steps
@@ -80,7 +91,9 @@ class WorldModelEnv:
         params = self._params if params is None else params
         idx = jax.random.randint(key, (), 0, params.start_obs.shape[0])
         obs = params.start_obs[idx].astype(jnp.float32)  # pixels stay uint8 in the start table
-        return obs, WorldModelState(obs, jnp.asarray(member, jnp.int32), jnp.zeros((), jnp.int32))
+        member = jnp.asarray(member, jnp.int32)
+        latent = None if params.start_latent is None else params.start_latent[member, idx]
+        return obs, WorldModelState(obs, member, jnp.zeros((), jnp.int32), latent)
 
     def reset(self, key, params=None):
         """A dataset start state in a uniformly random member (samplers choose otherwise)."""
@@ -90,23 +103,35 @@ class WorldModelEnv:
 
     def step(self, key, state: WorldModelState, action, params=None):
         params = self._params if params is None else params
-        next_obs, reward = predict_member(self.member, params.ensemble, state.member, state.obs, action)
-        return self._finish(key, state, next_obs, reward, params)
+        next_obs, reward, latent = step_member(self.member, member_params(params.ensemble, state.member),
+                                               state.latent, state.obs, action)
+        return self._finish(key, state, next_obs, reward, latent, params)
 
     def step_batch(self, keys, states: WorldModelState, actions, params=None, capacity: int | None = None):
         """``step`` for a batch of envs: routing observations to member weights where the
         member offers it (``predict_routed``, see routing.py) and ``capacity`` is given, else
-        the gather path (each env fetches its member's weights).
+        the gather path (each env fetches its member's weights). A member with a latent steps
+        its envs' latents, routed with their observations.
         """
         params = self._params if params is None else params
-        routed = getattr(self.member, "predict_routed", None)
-        if capacity is None or routed is None:
-            next_obs, reward = predict_gathered(self.member, params.ensemble, states.member, states.obs, actions)
+        latent = states.latent
+        if has_latent(self.member):
+            if capacity is None:
+                next_obs, reward, latent = step_gathered(self.member, params.ensemble, states.member, latent,
+                                                         states.obs, actions)
+            else:
+                next_obs, reward, latent = route_members(self.member, params.ensemble, states.member, states.obs,
+                                                         actions, capacity, latent=latent)
         else:
-            next_obs, reward = routed(params.ensemble, states.member, states.obs, actions, capacity)
-        return jax.vmap(self._finish, (0, 0, 0, 0, None))(keys, states, next_obs, reward, params)
+            routed = getattr(self.member, "predict_routed", None)
+            if capacity is None or routed is None:
+                next_obs, reward = predict_gathered(self.member, params.ensemble, states.member, states.obs, actions)
+            else:
+                next_obs, reward = routed(params.ensemble, states.member, states.obs, actions, capacity)
+        return jax.vmap(self._finish, (0, 0, 0, 0, None if latent is None else 0, None))(
+            keys, states, next_obs, reward, latent, params)
 
-    def _finish(self, key, state, next_obs, reward, params):
+    def _finish(self, key, state, next_obs, reward, latent, params):
         if self.projection is not None:
             next_obs = self.projection(next_obs)
         terminated = self.termination_fn(next_obs)
@@ -115,7 +140,7 @@ class WorldModelEnv:
         done = terminated | truncated
         reset_obs, reset_state = self.reset_to_member(key, state.member, params)
         new_state = jax.tree.map(
-            lambda r, s: jnp.where(done, r, s), reset_state, WorldModelState(next_obs, state.member, time)
+            lambda r, s: jnp.where(done, r, s), reset_state, WorldModelState(next_obs, state.member, time, latent)
         )
         info = {"final_observation": next_obs, "member": state.member,
                 "terminated": terminated, "truncated": truncated}
@@ -141,7 +166,7 @@ class EnsembleEnvState(NamedTuple):
     episodes_started: jax.Array
     # Per env [N]: the score of the trajectory it is in, accumulated across rollouts until the
     # episode ends or the env changes level (``trajectory_scores``).
-    trajectory: "TrajectoryScore"
+    trajectory: TrajectoryScore
 
 
 class TrajectoryScore(NamedTuple):
@@ -150,7 +175,7 @@ class TrajectoryScore(NamedTuple):
     level: jax.Array  # [N] the level they were spent in
 
     @classmethod
-    def empty(cls, num_envs: int) -> "TrajectoryScore":
+    def empty(cls, num_envs: int) -> TrajectoryScore:
         return cls(jnp.zeros(num_envs), jnp.zeros(num_envs, jnp.int32), jnp.full(num_envs, -1, jnp.int32))
 
 

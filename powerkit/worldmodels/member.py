@@ -13,6 +13,12 @@ A member is one architecture; its functions are pure and run inside ``jit``:
 - optional ``encode(params, batch) -> rows``: work done once per split before training
                                            (the MLP: features and normalised targets)
 - ``to_json() -> dict`` and ``from_json(d)``: the member's shape, saved beside its weights
+- optional, for a member that carries a state between steps (``world_model: conv_latent``;
+  attribute ``latent_size > 0``): ``latent_of(params, obs) -> latent`` (the state of a real
+  observation) and ``apply_latent(params, latent, obs, action) -> (next_obs, reward,
+  next_latent)``. Imagined episodes then step the latent, never re-reading the member's own
+  predicted observations (``step_member``); ``apply`` is one step from ``latent_of(obs)``.
+  Such a member trains on windows of ``horizon`` chained rows (``windows.py``).
 
 and its attributes ``obs_shape`` and ``action`` (an ``ActionSpec``). An ensemble is M
 members' params stacked along a leading axis (``init_ensemble``) and trained vmapped; a
@@ -95,6 +101,55 @@ def predict_gathered(model: WorldModelMember, params: Any, member, obs, action):
     """Every env in its own member (``member [N]``), each gathering its member's params:
     the path any architecture takes."""
     return jax.vmap(predict_member, (None, None, 0, 0, 0))(model, params, member, obs, action)
+
+
+def has_latent(model: WorldModelMember) -> bool:
+    """Whether ``model`` carries a state between steps (``latent_of``/``apply_latent``)."""
+    return getattr(model, "latent_size", 0) > 0
+
+
+def step_member(model: WorldModelMember, params: Any, latent, obs, action):
+    """``(next_obs, reward, next_latent)`` of one member (a batch or one env): through its
+    latent where it has one, else ``apply`` (``latent`` passed through unchanged)."""
+    if has_latent(model):
+        return model.apply_latent(params, latent, obs, action)
+    next_obs, reward, _ = model.apply(params, obs, action)
+    return next_obs, reward, latent
+
+
+def step_gathered(model: WorldModelMember, params: Any, member, latent, obs, action):
+    """``step_member`` for every env in its own member (``member [N]``), gathering weights."""
+    def one(m, lat, o, a):
+        return step_member(model, member_params(params, m), lat, o, a)
+
+    return jax.vmap(one, (0, None if latent is None else 0, 0, 0))(member, latent, obs, action)
+
+
+def start_latents(model: WorldModelMember, params: Any, obs: jax.Array, chunk: int = 1024) -> jax.Array | None:
+    """``[M, S, D]``: every member's latent of each of ``obs [S, ...]`` (None for a member
+    without one), computed once so that an episode's reset is a lookup, not an encoder pass."""
+    if not has_latent(model):
+        return None
+    encode = jax.jit(over_members(model, lambda p, o: model.latent_of(p, jnp.asarray(o, jnp.float32))))
+    parts = [encode(params, jnp.broadcast_to(obs[i:i + chunk], (num_members(params), *obs[i:i + chunk].shape)))
+             for i in range(0, obs.shape[0], chunk)]
+    return jnp.concatenate(parts, axis=1)
+
+
+def open_loop(model: WorldModelMember, params: Any, start: jax.Array, actions: jax.Array) -> jax.Array:
+    """``[M, T, B, *obs]``: each member from the real observations ``start [B, ...]`` on the
+    actions ``[T, B, ...]``, feeding back its own predictions (its latent, where it has one)."""
+    def one(p):
+        latent = model.latent_of(p, start) if has_latent(model) else None
+
+        def step(carry, action):
+            obs, lat = carry
+            next_obs, _, lat = step_member(model, p, lat, obs, action)
+            return (next_obs, lat), next_obs
+
+        return jax.lax.scan(step, (start, latent), actions)[1]
+
+    return over_members(model, one)(params)
 
 
 def example_batch(obs_shape: tuple[int, ...], action: ActionSpec, n: int = 2, obs_dtype=jnp.float32) -> Batch:

@@ -98,3 +98,17 @@ class ConvWorldModelParams(EnsembleTrainingParams):
         "transposed (Table 6's transposed convolutions, kernels twice the stride); subpixel is cheaper on a CPU.")
     lr: float = Field(1e-4, gt=0, description="Adam learning rate at the start (Table 6: 1e-4).")
     batch_size: int = Field(8, ge=1, description="Minibatch size per member (Table 6: 8).")
+
+
+class LatentConvWorldModelParams(ConvWorldModelParams):
+    """``world_model: conv`` that steps a latent state instead of re-encoding its own frames
+    (``worldmodels/latent.py``): trained on windows of ``horizon`` chained rows."""
+
+    latent_size: int = Field(256, ge=1, description="Width of the latent state the member steps.")
+    horizon: int = Field(
+        8, ge=1, description="Chained rows per training window: the member steps its latent this many "
+        "times from a real stack on the recorded actions, with every step's frame and reward in the loss "
+        "(an epoch starts a window at every row, so it costs about horizon x a one-step epoch).")
+    consistency: float = Field(
+        1.0, ge=0, description="Weight of the latent consistency term: each stepped latent against the "
+        "encoding of the real stack it should match (gradients stopped on the target).")

@@ -85,37 +85,41 @@ def predict_routed(spec: MLPMember, params: MLPParams, member, obs, action, capa
     return decode(spec, targets, obs, out)
 
 
-def route_members(model, params, member, obs, action, capacity: int):
+def route_members(model, params, member, obs, action, capacity: int, latent=None):
     """``predict_routed`` for any member whose ``apply`` takes a batch: the envs grouped by
     member into ``[M, c, ...]`` buffers and each member applied to its own group
     (``over_members``: vmapped, or in turn on a CPU for convolutions), through the same
     three exact paths and capacity ladder. What a conv member needs: gathering each env's
-    weights (``predict_gathered``) is a convolution vmapped over weights per env."""
-    from powerkit.worldmodels.member import num_members, over_members, predict_gathered
+    weights (``predict_gathered``) is a convolution vmapped over weights per env.
+
+    With ``latent`` (``[N, D]``: a member that carries a state, ``member.step_member``) the
+    latents are routed with the observations and ``(next_obs, reward, next_latent)`` come back."""
+    from powerkit.worldmodels.member import num_members, over_members, step_gathered, step_member
 
     m_count, n = num_members(params), member.shape[0]
     one_hot = jax.nn.one_hot(member, m_count, dtype=jnp.int32)
     counts = one_hot.sum(0)
     pos = (jnp.cumsum(one_hot, 0) - 1)[jnp.arange(n), member]
+    inputs = (obs, action) if latent is None else (obs, action, latent)
 
-    def apply_batch(p, o, a):
-        next_obs, reward, _ = model.apply(p, o, a)
-        return next_obs, reward
+    def apply_batch(p, o, a, *state):
+        next_obs, reward, next_latent = step_member(model, p, state[0] if state else None, o, a)
+        return (next_obs, reward) if latent is None else (next_obs, reward, next_latent)
 
     def single():
-        return apply_batch(member_params(params, member[0]), obs, action)
+        return apply_batch(member_params(params, member[0]), *inputs)
 
     def grouped_with(c):
         def run():
-            buf_obs = jnp.zeros((m_count, c, *obs.shape[1:]), obs.dtype).at[member, pos].set(obs)
-            buf_act = jnp.zeros((m_count, c, *action.shape[1:]), action.dtype).at[member, pos].set(action)
-            out = over_members(model, apply_batch)(params, buf_obs, buf_act)
+            bufs = [jnp.zeros((m_count, c, *x.shape[1:]), x.dtype).at[member, pos].set(x) for x in inputs]
+            out = over_members(model, apply_batch)(params, *bufs)
             return jax.tree.map(lambda x: x[member, pos], out)
 
         return run
 
     def gathered():
-        return predict_gathered(model, params, member, obs, action)
+        next_obs, reward, next_latent = step_gathered(model, params, member, latent, obs, action)
+        return (next_obs, reward) if latent is None else (next_obs, reward, next_latent)
 
     ladder = capacity_ladder(n, m_count, capacity)
     most = counts.max()

@@ -13,6 +13,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,13 +21,16 @@ import optax
 
 from powerkit.data.transitions import Batch, Transitions, stack_channels
 from powerkit.errors import PowerkitError
-from powerkit.worldmodels.member import (WorldModelMember, example_batch, init_ensemble, num_members, over_frames,
-                                        over_members)
+from powerkit.worldmodels.member import (WorldModelMember, example_batch, init_ensemble, num_members, open_loop,
+                                         over_frames, over_members)
 from powerkit.worldmodels.params import EnsembleTrainingParams
+from powerkit.worldmodels.windows import WindowBatch, gather_windows, successor_rows, window_rows
 
 
-class DeviceRows(NamedTuple):
-    """A split of a dataset as program arguments: frames once, rows by index."""
+@flax.struct.dataclass
+class DeviceRows:
+    """A split of a dataset as program arguments: frames once, rows by index; with a
+    ``horizon``, minibatches are windows of that many chained rows (``windows.py``)."""
 
     frames: jax.Array  # [F, *obs_shape]
     obs_index: jax.Array  # [N]
@@ -34,12 +38,15 @@ class DeviceRows(NamedTuple):
     action: jax.Array
     reward: jax.Array
     stacks: jax.Array | None = None  # [F, k] when observations are stacks of k frames
+    succ: jax.Array | None = None  # [N] each row's successor row (-1: none), for windows
+    horizon: int | None = flax.struct.field(pytree_node=False, default=None)  # None: single rows
 
     @classmethod
-    def of(cls, data: Transitions) -> "DeviceRows":
+    def of(cls, data: Transitions, horizon: int | None = None) -> DeviceRows:
         stacks = jnp.asarray(data.stack_index(data.frame_stack)) if data.frame_stack > 1 else None
+        succ = jnp.asarray(successor_rows(data)) if horizon is not None else None
         return cls(jnp.asarray(data.frames), jnp.asarray(data.obs_index), jnp.asarray(data.next_index),
-                   jnp.asarray(data.action), jnp.asarray(data.reward), stacks)
+                   jnp.asarray(data.action), jnp.asarray(data.reward), stacks, succ, horizon)
 
     @property
     def size(self) -> int:
@@ -50,11 +57,15 @@ class DeviceRows(NamedTuple):
             return self.frames[frame_index]
         return stack_channels(self.frames[self.stacks[frame_index]], self.frames.ndim - 1)
 
-    def batch(self, idx: jax.Array) -> Batch:
+    def batch(self, idx: jax.Array) -> Batch | WindowBatch:
+        if self.horizon is not None:
+            rows, mask = window_rows(self.succ, idx, self.horizon, jnp)
+            return WindowBatch(self.observe(self.obs_index[idx]), self.action[rows], self.reward[rows],
+                               self.observe(self.next_index[rows]), mask)
         return Batch(self.observe(self.obs_index[idx]), self.action[idx], self.reward[idx],
                      self.observe(self.next_index[idx]))
 
-    def all(self) -> Batch:
+    def all(self) -> Batch | WindowBatch:
         return self.batch(jnp.arange(self.size))
 
 
@@ -78,7 +89,7 @@ def training_rows(member: WorldModelMember, params: Any, data: Transitions) -> D
     """What the training program indexes minibatches from: the member's ``encode`` of the
     whole split where it has one (work done once, e.g. normalising vector observations),
     else the frames and row indices themselves (pixels stay uint8, gathered per minibatch)."""
-    rows = DeviceRows.of(data)
+    rows = DeviceRows.of(data, member_horizon(member))
     encode = getattr(member, "encode", None)
     return rows if encode is None else EncodedRows(encode(params, rows.all()))
 
@@ -155,16 +166,32 @@ HOST_FEED_BYTES = 1 << 30
 
 
 class HostRows(NamedTuple):
-    """A split left in host memory (numpy): minibatches are gathered there and sent per step."""
+    """A split left in host memory (numpy): minibatches are gathered there and sent per step
+    (windows of ``horizon`` chained rows where a horizon is given)."""
 
     data: Transitions
+    horizon: int | None = None
+    succ: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, data: Transitions, horizon: int | None = None) -> HostRows:
+        return cls(data, horizon, successor_rows(data) if horizon is not None else None)
 
     @property
     def size(self) -> int:
         return len(self.data)
 
-    def batch(self, idx: np.ndarray) -> Batch:
+    def batch(self, idx: np.ndarray) -> Batch | WindowBatch:
+        if self.horizon is not None:
+            return gather_windows(self.data, self.succ, idx, self.horizon)
         return self.data.batch(idx)
+
+
+def member_horizon(member: WorldModelMember) -> int | None:
+    """How many chained rows make one of a member's training windows (``WindowBatch``);
+    None for a member that trains on single rows (``Batch``)."""
+    horizon = getattr(member, "horizon", None)
+    return None if horizon is None else int(horizon)
 
 
 def _step_all(member: WorldModelMember, tx: optax.GradientTransformation) -> Callable:
@@ -265,19 +292,29 @@ def make_epoch(member: WorldModelMember, tx: optax.GradientTransformation, batch
     return epoch
 
 
-def make_eval(member: WorldModelMember) -> Callable:
-    """The training objective of every member on the whole of ``data``: ``[M]``."""
+def make_eval(member: WorldModelMember, window_chunk: int = 256) -> Callable:
+    """The training objective of every member on the whole of ``data``: ``[M]``. Windows
+    (members with a ``horizon``) are measured ``window_chunk`` at a time (a whole split of
+    windows at once would hold every window's frames), as the mean over the whole chunks."""
 
     def evaluate(params, data: DeviceRows | EncodedRows):
-        batch = data.all()
-        return over_members(member, lambda p: member.loss(p, batch)[0])(params)
+        if getattr(data, "horizon", None) is None:
+            batch = data.all()
+            return over_members(member, lambda p: member.loss(p, batch)[0])(params)
+        chunks = max(1, data.size // window_chunk)
+        starts = jnp.arange(chunks * min(window_chunk, data.size)).reshape(chunks, -1)
+        per_chunk = jax.lax.map(
+            lambda idx: over_members(member, lambda p: member.loss(p, data.batch(idx))[0])(params), starts)
+        return per_chunk.mean(0)
 
     return evaluate
 
 
 def make_host_eval(member: WorldModelMember, chunk: int = 4096) -> Callable:
-    """``make_eval`` over a split in host memory, ``chunk`` rows at a time (row-weighted mean)."""
+    """``make_eval`` over a split in host memory, ``chunk`` rows at a time (row-weighted mean;
+    windows ``chunk / horizon`` at a time)."""
     loss = jax.jit(lambda params, batch: over_members(member, lambda p: member.loss(p, batch)[0])(params))
+    chunk = max(1, chunk // (member_horizon(member) or 1))
 
     def evaluate(params, data: HostRows):
         total, rows = 0.0, 0
@@ -424,11 +461,17 @@ def training_step_bytes(member: WorldModelMember, tx: optax.GradientTransformati
     opt_state = jax.eval_shape(jax.vmap(tx.init), params)
     m = int(init_keys.shape[0])
 
-    def minibatch(x):
+    def minibatch(x, steps=()):
         x = np.asarray(x)
-        return jax.ShapeDtypeStruct((m, batch_size, *x.shape[1:]), x.dtype)
+        return jax.ShapeDtypeStruct((m, batch_size, *steps, *x.shape[1:]), x.dtype)
 
-    batch = jax.tree.map(minibatch, example)
+    horizon = member_horizon(member)
+    if horizon is None:
+        batch = jax.tree.map(minibatch, example)
+    else:  # windows: the start's observation, then every step's action, reward, observation
+        batch = WindowBatch(minibatch(example.obs), minibatch(example.action, (horizon,)),
+                            minibatch(example.reward, (horizon,)), minibatch(example.next_obs, (horizon,)),
+                            jax.ShapeDtypeStruct((m, batch_size, horizon), jnp.float32))
     stats = jax.jit(_step_all(member, tx)).lower(params, opt_state, batch).compile().memory_analysis()
     if stats is None:
         return 0
@@ -483,7 +526,8 @@ def train_members(
         if getattr(member, "encode", None) is not None:
             raise PowerkitError("world_model.params.feed: host feeds raw rows, but this member trains on "
                                 "rows it encodes on the device; use feed: device")
-        train, val = HostRows(train_data), HostRows(val_data)
+        horizon = member_horizon(member)
+        train, val = HostRows.of(train_data, horizon), HostRows.of(val_data, horizon)
         eval_fn = make_host_eval(member)
     else:
         # ``encode`` sees one member's params: what it reads (fixed statistics) is the same in all.
@@ -641,15 +685,7 @@ def open_loop_error(member: WorldModelMember, params: Any, data: Transitions,
     else:
         var = np.maximum(np.asarray(data.frames, np.float64).reshape(len(data.frames), -1).var(0), 1e-12)
 
-    @jax.jit
-    def rollouts(params):
-        def one(p):
-            def step(obs, action):
-                next_obs, _, _ = member.apply(p, obs, action)
-                return next_obs, next_obs
-            return jax.lax.scan(step, start, actions)[1]  # [H, E, *obs]
-        return over_members(member, one)(params)
-
+    rollouts = jax.jit(lambda p: open_loop(member, p, start, actions))  # [M, H, E, *obs]
     predicted = np.swapaxes(np.asarray(rollouts(params), np.float64), 1, 2)  # [M, E, H, *obs]
     if pixels:
         predicted = predicted[..., -3:] / 255.0
@@ -680,14 +716,18 @@ def flag_diverged(val_loss: list[float]) -> list[bool]:
     return (val > DIVERGED_FACTOR * np.median(val)).tolist()
 
 
+FITTING_STACKS = 256  # rows whose stacks a frame member's init sees (evenly spread)
+
+
 def fitting_example(member: WorldModelMember, data: Transitions) -> Batch:
     """What members fit fixed statistics on at init: every row. Over frames, every row's
-    action and reward but two rows' stacks: a stack per row would copy each frame 2k times
-    (1.8 GB at 5e4 rows of three 64px frames), and a conv member's statistics are its
-    rewards' (``ConvMember.init``)."""
+    action and reward but only ``FITTING_STACKS`` rows' stacks, spread evenly over the split:
+    a stack per row would copy each frame 2k times (1.8 GB at 5e4 rows of three 64px frames);
+    a conv member's statistics are its rewards' (``ConvMember.init``) and, for a latent one,
+    the mean frame (``LatentConvMember.init``)."""
     if not over_frames(member):
         return data.batch(np.arange(len(data)))
-    few = data.batch(np.arange(min(2, len(data))))
+    few = data.batch(np.unique(np.linspace(0, len(data) - 1, min(FITTING_STACKS, len(data))).astype(np.int64)))
     return Batch(few.obs, np.asarray(data.action), np.asarray(data.reward), few.next_obs)
 
 
