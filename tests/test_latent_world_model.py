@@ -3,10 +3,13 @@ latent state, trained on windows of chained rows, and the env, routing and open 
 carry its latent."""
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from powerkit.envs.spaces import ActionSpec
 from powerkit.worldmodels.latent import LatentConvMember
@@ -147,3 +150,38 @@ def test_an_env_in_latent_members_resets_from_their_start_latents_and_routes_the
     one = env.default_params.member_slice(1)
     assert one.start_latent.shape == (1, 5, 32)
     np.testing.assert_array_equal(np.asarray(one.start_latent[0]), np.asarray(table[1]))
+
+
+TINY = Path(__file__).parents[1] / "experiments" / "tiny" / "cheetah_visual_latent.yaml"
+
+
+@pytest.fixture(scope="module")
+def latent_run(tmp_path_factory, stage_cache) -> Path:
+    from powerkit.manifest import load_manifest
+    from powerkit.pipeline import run_pipeline
+
+    return run_pipeline(load_manifest(TINY), out=tmp_path_factory.mktemp("runs") / "latent", show_progress=False,
+                        cache=stage_cache)
+
+
+def test_the_latent_pipeline_trains_an_agent_in_latent_members_and_saves_them(latent_run):
+    """experiments/tiny/cheetah_visual_latent.yaml end to end (its dataset is the tiny conv
+    run's, from the shared stage cache): the members' latents carry imagined episodes for the
+    agent and eval.imagined, and the saved ensemble reads back as latent members."""
+    from powerkit.registry import load_registry
+    from powerkit.worldmodels.checkpoint import load_ensemble
+
+    r = json.loads((latent_run / "results.json").read_text())
+    wm = r["world_models"]
+    assert all(0 < m < 1 for m in wm["val_mse"]) and wm["val_open_loop_error"]["horizons"][0] == 1
+    assert (latent_run / "open_loop.png").exists()
+    imagined = r["eval"]["imagined"]
+    assert imagined["members"] == 2 and np.isfinite(imagined["agent"]).all()
+    assert np.isfinite(r["eval"]["return_mean"])
+    factory = load_registry().get("world_model", "conv_latent")
+    world_model = factory.build(factory.params.model_validate(
+        {"encoder_channels": [8, 16, 16], "dynamics_hidden": [64], "decoder_channels": 8, "reward_hidden": 32,
+         "latent_size": 32, "horizon": 4}))
+    ensemble = load_ensemble(latent_run, world_model)
+    assert isinstance(ensemble.member, LatentConvMember) and ensemble.member.horizon == 4
+    assert ensemble.params.mean_logits.shape == (2, 64, 64, 3)
