@@ -93,8 +93,9 @@ class ConvParams(NamedTuple):
 
 
 @dataclass(frozen=True)
-class ConvMember:
-    """A ``WorldModelMember`` over stacks of frames; hashable (it closes over jitted functions)."""
+class FrameMemberShape:
+    """What the conv members share: the frames they take, their layers' widths and how an
+    ensemble of them runs. Hashable (members close over jitted functions)."""
 
     obs_shape: tuple[int, int, int]  # (H, W, 3k)
     action: ActionSpec
@@ -119,6 +120,25 @@ class ConvMember:
     @property
     def frame_stack(self) -> int:
         return self.obs_shape[-1] // 3
+
+    def shape_json(self) -> dict:
+        return {"obs_shape": list(self.obs_shape), "action": self.action.to_json(),
+                "encoder_channels": list(self.encoder_channels), "dynamics_hidden": list(self.dynamics_hidden),
+                "decoder_channels": self.decoder_channels, "reward_hidden": self.reward_hidden,
+                "decoder": self.decoder}
+
+    @staticmethod
+    def shape_from_json(d: dict) -> dict:
+        """``shape_json``'s keys back as keyword arguments."""
+        return {"obs_shape": tuple(d["obs_shape"]), "action": ActionSpec.from_json(d["action"]),
+                "encoder_channels": tuple(d["encoder_channels"]), "dynamics_hidden": tuple(d["dynamics_hidden"]),
+                "decoder_channels": d["decoder_channels"], "reward_hidden": d["reward_hidden"],
+                "decoder": d["decoder"]}
+
+
+@dataclass(frozen=True)
+class ConvMember(FrameMemberShape):
+    """A ``WorldModelMember`` over stacks of frames that re-encodes its own predicted frames."""
 
     @property
     def net(self) -> ConvNet:
@@ -168,15 +188,11 @@ class ConvMember:
         return pixel + (reward_err**2).mean(), pixel
 
     def to_json(self) -> dict:
-        return {"obs_shape": list(self.obs_shape), "action": self.action.to_json(),
-                "encoder_channels": list(self.encoder_channels), "dynamics_hidden": list(self.dynamics_hidden),
-                "decoder_channels": self.decoder_channels, "reward_hidden": self.reward_hidden,
-                "decoder": self.decoder}
+        return self.shape_json()
 
     @classmethod
     def from_json(cls, d: dict) -> "ConvMember":
-        return cls(tuple(d["obs_shape"]), ActionSpec.from_json(d["action"]), tuple(d["encoder_channels"]),
-                   tuple(d["dynamics_hidden"]), d["decoder_channels"], d["reward_hidden"], d["decoder"])
+        return cls(**cls.shape_from_json(d))
 
 
 def check_frame_shape(obs_shape: tuple[int, ...], encoder_layers: int = ENCODER_STRIDES) -> None:

@@ -37,7 +37,7 @@ import numpy as np
 from powerkit.data.transitions import Batch
 from powerkit.envs.spaces import ActionSpec
 from powerkit.errors import PowerkitError
-from powerkit.worldmodels.conv import check_frame_shape, decode_frame, encode_frames
+from powerkit.worldmodels.conv import FrameMemberShape, check_frame_shape, decode_frame, encode_frames
 from powerkit.worldmodels.mlp import STD_FLOOR, Normalizer
 from powerkit.worldmodels.windows import WindowBatch
 
@@ -97,31 +97,17 @@ MEAN_FRAME_CLIP = 0.02  # the mean frame's values kept inside [c, 1 - c]: finite
 
 
 @dataclass(frozen=True)
-class LatentConvMember:
+class LatentConvMember(FrameMemberShape):
     """A ``WorldModelMember`` over stacks of frames that carries a latent state; hashable."""
 
-    obs_shape: tuple[int, int, int]  # (H, W, 3k)
-    action: ActionSpec
-    encoder_channels: tuple[int, ...] = (64, 128, 256)
-    dynamics_hidden: tuple[int, ...] = (256, 256)
-    decoder_channels: int = 64
-    reward_hidden: int = 256
-    decoder: str = "subpixel"
     latent_size: int = 256
     horizon: int = 8  # chained rows per training window
     consistency: float = 1.0  # weight of the latent consistency term
-    member_axis: str = "auto"  # as ConvMember's: members in turn on a CPU
 
     def __post_init__(self):
-        check_frame_shape(self.obs_shape, len(self.encoder_channels))
-        if self.decoder not in ("subpixel", "transposed"):
-            raise PowerkitError(f"world_model.params.decoder: {self.decoder!r} is not subpixel or transposed")
+        super().__post_init__()
         if self.latent_size < 1 or self.horizon < 1:
             raise PowerkitError("world_model.params: latent_size and horizon must be at least 1")
-
-    @property
-    def map_members(self) -> bool:
-        return self.member_axis == "map" or (self.member_axis == "auto" and jax.default_backend() == "cpu")
 
     @property
     def encoder_net(self) -> LatentEncoder:
@@ -207,24 +193,20 @@ class LatentConvMember:
         return pixel + reward_loss + self.consistency * consistency, pixel
 
     def to_json(self) -> dict:
-        return {"obs_shape": list(self.obs_shape), "action": self.action.to_json(),
-                "encoder_channels": list(self.encoder_channels), "dynamics_hidden": list(self.dynamics_hidden),
-                "decoder_channels": self.decoder_channels, "reward_hidden": self.reward_hidden,
-                "decoder": self.decoder, "latent_size": self.latent_size, "horizon": self.horizon,
+        return {**self.shape_json(), "latent_size": self.latent_size, "horizon": self.horizon,
                 "consistency": self.consistency}
 
     @classmethod
     def from_json(cls, d: dict) -> LatentConvMember:
-        return cls(tuple(d["obs_shape"]), ActionSpec.from_json(d["action"]), tuple(d["encoder_channels"]),
-                   tuple(d["dynamics_hidden"]), d["decoder_channels"], d["reward_hidden"], d["decoder"],
-                   d["latent_size"], d["horizon"], d["consistency"])
+        return cls(**cls.shape_from_json(d), latent_size=d["latent_size"], horizon=d["horizon"],
+                   consistency=d["consistency"])
 
 
 def make_latent_member(params, obs_shape: tuple[int, ...], action: ActionSpec) -> LatentConvMember:
     check_frame_shape(tuple(obs_shape))
     return LatentConvMember(tuple(obs_shape), action, tuple(params.encoder_channels), tuple(params.dynamics_hidden),
-                            params.decoder_channels, params.reward_hidden, params.decoder, params.latent_size,
-                            params.horizon, params.consistency)
+                            params.decoder_channels, params.reward_hidden, params.decoder,
+                            latent_size=params.latent_size, horizon=params.horizon, consistency=params.consistency)
 
 
 def make_latent_world_model(params, registry=None):
