@@ -36,6 +36,10 @@ def powerkit_register(registry) -> None:
                          ("halfcheetah", "never_rule")]:
         registry.add("termination", env_id, params=NoParams, factory=f"powerkit.envs.termination:{rule}",
                      description=f"{env_id}'s own termination rule on (predicted) observations.")
+    for env_id in ("halfcheetah", "hopper", "walker2d", "ant"):
+        registry.add("reward_term", env_id, params=NoParams, factory=f"powerkit.envs.reward_terms:{env_id}_term",
+                     description=f"Brax {env_id}'s control cost, a known function of the action "
+                     "(world_model.known_reward: members learn the rest of the reward).")
     registry.add(
         "dataset", "curated", params=CuratedDatasetParams,
         factory="powerkit.data.curation:curate_dataset",

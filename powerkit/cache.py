@@ -48,6 +48,8 @@ def world_models_key(data: dict, dataset: str, version: int = 1) -> str:
     # routing and projection change how the agent's envs step, not what is trained.
     world_model = {k: v for k, v in dict(data["world_model"]).items()
                    if k not in ("project_observations", "data_bounds_margin", "start_states", "episode_steps")}
+    if not world_model.get("known_reward"):  # off: the keys of ensembles trained before it existed
+        world_model.pop("known_reward", None)
     ensemble = {k: v for k, v in dict(world_model.get("ensemble") or {}).items() if k != "routing"}
     world_model["ensemble"] = ensemble
     key = {"dataset": dataset, "subsample": subsample, "world_model": world_model}

@@ -115,6 +115,13 @@ class WorldModelStage(StageSpec):
         "(hold-out members, eval.imagined) still play whole episodes; the in-model returns logged in "
         "training are of the short ones (so the exploitation gap compares unlike lengths).",
     )
+    known_reward: bool = Field(
+        False, description="The members learn the reward less the part that is a known function of the "
+        "action (the env's reward_term: Brax locomotion's control cost w·|a|²), and the world-model env adds "
+        "that part back on the agent's own action, exactly, as termination comes from the env's known rule. "
+        "The world models' reward metrics are then of the learned part. False: the members learn the whole "
+        "reward, as the paper's do. Needs a reward_term registered for the env.",
+    )
     data_bounds_margin: float | None = Field(
         None, ge=0, description="Also clip predicted observations to the box of the training data's "
         "observations, widened on each side by this fraction of its width; None: off. For unbounded "
@@ -655,6 +662,7 @@ def validate_manifest(
 
     warnings: list[tuple[Loc, str, str]] = []
     problems += observation_problems(params, data)
+    problems += known_reward_problems(params, data, registry)
     if manifest is not None:
         problems += [(loc, message, "value") for loc, message in manifest.cross_stage_problems()]
         if "agent" in components:
@@ -668,6 +676,20 @@ def validate_manifest(
         manifest=manifest, params=params, components=components, data=_plain(data), source=source,
         warnings=tuple(w.text for w in warning_records), warning_records=warning_records,
     )
+
+
+def known_reward_problems(params: Mapping[str, BaseModel], data: Mapping[str, Any],
+                          registry: Registry) -> list[tuple[Loc, str, str]]:
+    """``world_model.known_reward`` on an env with no ``reward_term`` registered for its id."""
+    world_model = data.get("world_model")
+    env_id = getattr(params.get("env"), "env_id", None)
+    if not isinstance(world_model, Mapping) or world_model.get("known_reward") is not True or env_id is None:
+        return []
+    if env_id in registry.names("reward_term"):
+        return []
+    known = ", ".join(registry.names("reward_term")) or "none"
+    return [(("world_model", "known_reward"), f"env {env_id!r} has no known reward term (reward_term components: "
+             f"{known}): set it false, or register a reward_term named {env_id!r} in a plugin", "value")]
 
 
 def observation_problems(params: Mapping[str, BaseModel], data: Mapping[str, Any]) -> list[tuple[Loc, str, str]]:

@@ -24,7 +24,7 @@ from pydantic import BaseModel
 from powerkit import hookspecs
 from powerkit.errors import PowerkitError
 
-KINDS = ("env", "termination", "dataset", "world_model", "sampler", "score", "network", "agent", "evaluate")
+KINDS = ("env", "termination", "reward_term", "dataset", "world_model", "sampler", "score", "network", "agent", "evaluate")
 
 # What an agent may need the pipeline to provide (``registry.add("agent", ..., requires=...)``).
 AGENT_NEEDS = ("dataset", "world_models", "sampler", "real_env")

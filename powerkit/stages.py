@@ -184,7 +184,16 @@ class WorldModelsStage(Stage):
 
     def run(self, ctx, art):
         world_model, data = self.component("world_model"), art["dataset"]
+        if self.m.world_model.known_reward:
+            # The members learn the reward less its known part; the model env adds it back.
+            from powerkit.envs.reward_terms import without_reward_term
+
+            term = known_reward_term(ctx.env)
+            data = dataclasses.replace(data, train=without_reward_term(data.train, term),
+                                       left_out=without_reward_term(data.left_out, term))
         ensemble = world_model.train(ctx, data.train, self.m.world_model.ensemble)
+        if self.m.world_model.known_reward:
+            ensemble.training["reward_modelled"] = "the reward less the env's reward_term (known_reward)"
         # A world model whose params have no test_max_transitions (a plugin's own) gets no test split.
         test_rows = int(getattr(getattr(world_model, "params", None), "test_max_transitions", 0))
         if data.left_out is not None and len(data.left_out) and test_rows:
@@ -393,18 +402,30 @@ def agent_model_env(m, ctx, art, holdout: bool, whole_episodes: bool = False):
     return model_env(ctx.env, art["world_models"], art["dataset"].train, holdout=holdout,
                      project=m.world_model.project_observations, data_bounds_margin=m.world_model.data_bounds_margin,
                      start_states=m.world_model.start_states,
-                     episode_steps=None if whole_episodes else m.world_model.episode_steps)
+                     episode_steps=None if whole_episodes else m.world_model.episode_steps,
+                     known_reward=m.world_model.known_reward)
+
+
+def known_reward_term(real_env):
+    """The real env's ``reward_term`` (``world_model.known_reward``); an error if it has none
+    (``validate`` reports it first for the built-in envs)."""
+    term = getattr(real_env, "reward_term", None)
+    if term is None:
+        raise PowerkitError(f"world_model.known_reward: env {real_env.env_id} has no known reward term (a "
+                            "reward_term component named by its env id): set world_model.known_reward: false")
+    return term
 
 
 def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
               data_bounds_margin: float | None = None, start_states: str = "episode_starts",
-              episode_steps: int | None = None):
+              episode_steps: int | None = None, known_reward: bool = False):
     """A ``WorldModelEnv`` over the ensemble's members (or its hold-out members), starting
     from the dataset's episode starts, ending by the real env's rules, its predictions kept
     inside the observation space (``project``) and, with ``data_bounds_margin``, inside
     the dataset's box widened by that fraction; ``start_states="all"``: episodes start from
     any observation of the dataset instead of its episode starts; ``episode_steps``: episodes
-    truncated after that many steps (at most the real env's time limit)."""
+    truncated after that many steps (at most the real env's time limit); ``known_reward``:
+    the members predict the reward less the env's ``reward_term``, which the env adds."""
     import jax.numpy as jnp
 
     from powerkit.envs.projection import ObservationProjection
@@ -426,6 +447,7 @@ def model_env(real_env, ensemble, dataset, holdout: bool, project: bool = True,
                          real_env.termination_fn, min(real_env.max_steps, episode_steps or real_env.max_steps),
                          space, real_env.action_space(),
                          projection=projection,
-                         forward_velocity_index=getattr(real_env, "forward_velocity_index", None))
+                         forward_velocity_index=getattr(real_env, "forward_velocity_index", None),
+                         reward_term=known_reward_term(real_env) if known_reward else None)
 
 

@@ -35,9 +35,11 @@ def random_rollout(env, num_envs: int, steps: int, seed: int = 0, vmapped_refere
             if vmapped_reference:  # the keys batch.step splits for batch_step
                 ref = jax.vmap(env.step)(jax.random.split(ks, num_envs), state, action)
                 ref = (ref[0], ref[2], ref[3], ref[4])
-            # The root's x velocity in the physics state the step left (a fresh start's where it ended).
-            root_vx = out.state.physics.pipeline_state.qd[:, 0]
-            return out.state, (out.obs, out.reward, out.done, out.truncated, out.final_obs, state.t, root_vx, ref)
+            # The root's x velocity in the physics state the step left (a fresh start's where it
+            # ended), the action taken and the control cost the env paid for it (zero after a reset).
+            measured = {"root_vx": out.state.physics.pipeline_state.qd[:, 0], "action": action,
+                        "reward_ctrl": out.state.physics.metrics["reward_ctrl"]}
+            return out.state, (out.obs, out.reward, out.done, out.truncated, out.final_obs, state.t, measured, ref)
 
         _, trace = jax.lax.scan(body, state, jax.random.split(key, steps))
         return obs, trace
@@ -127,9 +129,21 @@ def test_the_declared_forward_velocity_dimension_is_the_roots_x_velocity(rollout
     """What a world-model env reports as the body's forward velocity (its predicted
     observation at ``forward_velocity_index``) is, on the real env's own observations, the
     physics state's ``qd[0]`` on every step that did not end an episode."""
-    env, (_, (_, _, done, _, final_obs, _, root_vx, _)) = rollout_of(env_id)
+    env, (_, (_, _, done, _, final_obs, _, measured, _)) = rollout_of(env_id)
+    root_vx = measured["root_vx"]
     assert np.abs(root_vx).max() > 0.1  # random bodies move
     np.testing.assert_array_equal(final_obs[~done][:, env.forward_velocity_index], root_vx[~done])
+
+
+@pytest.mark.parametrize("env_id", ["hopper", "walker2d", "ant", "halfcheetah"])
+def test_the_known_reward_term_is_the_control_cost_the_env_pays(rollout_of, env_id):
+    """``world_model.known_reward`` adds the env's ``reward_term`` of the action to what a
+    member predicts: on real steps it must be the ``reward_ctrl`` the physics paid."""
+    env, (_, (_, _, done, _, _, _, measured, _)) = rollout_of(env_id)
+    paid = measured["reward_ctrl"][~done]
+    term = np.asarray(env.reward_term(jnp.asarray(measured["action"][~done])))
+    assert paid.size > 1000 and (paid < 0).all()  # random actions cost something every step
+    np.testing.assert_allclose(term, paid, rtol=1e-5, atol=1e-7)
 
 
 def test_halfcheetah_declares_its_forward_velocity_dimension(registry):

@@ -543,3 +543,14 @@ def test_json_schema_does_not_require_the_optional_sections(registry):
     assert {"dataset", "world_model", "sampler"} <= set(schema["properties"])
     assert not {"dataset", "world_model", "sampler"} & set(schema.get("required", []))
     assert {"env", "agent", "evaluate"} <= set(schema["required"])
+
+
+def test_known_reward_needs_a_reward_term_for_the_env(write, registry):
+    """CartPole has no known reward term: ``world_model.known_reward`` on it names the env
+    and the terms there are; Brax's halfcheetah has one."""
+    (problem,) = problems_of(write(), registry, ["world_model.known_reward=true"])
+    assert "world_model.known_reward" in problem and "'CartPole-v1' has no known reward term" in problem
+    assert "halfcheetah" in problem
+    resolved = load_manifest(Path(__file__).parents[1] / "experiments/tiny/cheetah_visual.yaml", ["world_model.known_reward=true"],
+                             registry=registry)
+    assert resolved.manifest.world_model.known_reward

@@ -293,3 +293,34 @@ def test_plr_learns_scores_and_leaves_uniform_weights_inside_train_ppo(wm_env):
     # Every episode start drew a level: the clock is the run's episodes started.
     started = sum(np.sum(h["sampler/episodes_started"]) for h in trained.history)
     assert int(last.clock) == started > 16
+
+
+def test_a_known_reward_term_is_added_to_the_members_prediction_on_the_action_taken(
+        wm_env, trained_ensemble, random_cartpole_data, cartpole_env):
+    """``world_model.known_reward``: the env's reward is the member's prediction plus the
+    term of the action, on the single-env step and on both batched paths."""
+    term = lambda action: -0.25 - 0.5 * jnp.asarray(action, jnp.float32)  # a stand-in known part
+    with_term = WorldModelEnv(trained_ensemble.member, wm_env.default_params, cartpole_env.termination_fn,
+                              cartpole_env.max_steps, cartpole_env.observation_space(), cartpole_env.action_space(),
+                              reward_term=term)
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    _, states = jax.vmap(wm_env.reset)(keys)
+    actions = jnp.arange(8) % 2
+    plain = jax.vmap(wm_env.step)(keys, states, actions)
+    added = jax.vmap(with_term.step)(keys, states, actions)
+    np.testing.assert_allclose(added[2], plain[2] + term(actions), atol=1e-6)
+    np.testing.assert_array_equal(added[0], plain[0])  # the term changes the reward alone
+    for capacity in (None, 8):
+        batched = with_term.step_batch(keys, states, actions, capacity=capacity)
+        np.testing.assert_allclose(batched[2], added[2], atol=1e-5)
+
+
+def test_without_reward_term_subtracts_the_term_from_every_row(random_cartpole_data):
+    from powerkit.envs.reward_terms import control_cost, without_reward_term
+
+    data = random_cartpole_data
+    residual = without_reward_term(data, lambda a: -2.0 * jnp.asarray(a, jnp.float32))
+    np.testing.assert_allclose(residual.reward, data.reward + 2.0 * data.action, atol=1e-6)
+    assert residual.frames is data.frames and without_reward_term(None, None) is None
+    # Brax's control cost: -w·Σa² over the action's last axis.
+    np.testing.assert_allclose(control_cost(jnp.array([[1.0, -2.0], [0.5, 0.0]]), 0.1), [-0.5, -0.025], atol=1e-7)

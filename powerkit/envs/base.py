@@ -16,6 +16,8 @@ import jax
 from powerkit.envs.spaces import ActionSpec, ObsScale
 
 TerminationFn = Callable[[jax.Array], jax.Array]  # obs [..., *obs_shape] -> terminated [...]
+# action [..., A] -> the part of the reward that is a known function of the action [...]
+RewardTermFn = Callable[[jax.Array], jax.Array]
 
 # The step-info key of the body's forward velocity (m/s), for envs that measure one (Brax's
 # locomotion envs: their ``x_velocity`` metric): evaluation reports each episode's mean.
@@ -45,6 +47,9 @@ class Env(Protocol):
     # Optional: ``forward_velocity_index: int | None``, the observation dimension that holds
     # the body's forward velocity, so that a world-model env reports it from its predicted
     # observations as the real env reports its own (``FORWARD_VELOCITY``).
+    # Optional: ``reward_term: RewardTermFn | None``, the part of the reward known from the
+    # action alone (Brax's control cost; a ``reward_term`` component named by the env id,
+    # ``envs/reward_terms.py``), for ``world_model.known_reward``.
 
     def observation_space(self) -> Any: ...
 

@@ -18,8 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from powerkit.envs.base import FORWARD_VELOCITY, TerminationFn
+from powerkit.envs.base import FORWARD_VELOCITY, RewardTermFn, TerminationFn
 from powerkit.envs.params import BraxEnvParams
+from powerkit.envs.reward_terms import reward_term_for
 from powerkit.envs.spaces import ActionSpec, ObsScale
 from powerkit.envs.termination import termination_for
 from powerkit.errors import PowerkitError
@@ -44,6 +45,8 @@ class BraxEnv:
     termination_fn: TerminationFn | None
     # The observation dimension of the root's x velocity (``qd[0]``), where the env is known.
     forward_velocity_index: int | None = None
+    # The reward's part known from the action (the control cost), where one is registered.
+    reward_term: RewardTermFn | None = None
 
     def reset(self, key: jax.Array) -> tuple[jax.Array, BraxEnvState]:
         # Brax's reset leaves some fields weakly typed (``done``, metrics) that a step makes
@@ -141,6 +144,10 @@ class PixelBraxEnv:
     forward_velocity_index = None  # frames hold no velocity dimension
 
     @property
+    def reward_term(self) -> RewardTermFn | None:
+        return self.state_env.reward_term  # a function of the action: the same on frames
+
+    @property
     def termination_fn(self) -> TerminationFn:
         return lambda frames: jnp.zeros(jnp.shape(frames)[:-3], bool)  # pixel envs never terminate
 
@@ -220,6 +227,7 @@ def make_brax_env(params: BraxEnvParams, registry=None) -> BraxEnv | PixelBraxEn
         obs_scale=ObsScale((0.0,) * obs_shape[0], (1.0,) * obs_shape[0]), max_steps=params.episode_length,
         termination_fn=termination_for(params.env_id, registry),
         forward_velocity_index=_FORWARD_VELOCITY_INDEX.get(params.env_id),
+        reward_term=reward_term_for(params.env_id, registry),
     )
     if params.pixels is None:
         return state_env

@@ -5,7 +5,8 @@ The ensemble is the env's *params* (as gymnax passes ``env_params``), so every f
 here is pure and the weights are arguments of the jitted program, not constants baked in.
 A transition never touches the real env: next observation and reward come from the
 member, termination from the env's known rule on the predicted observation, the time
-limit from a step counter.
+limit from a step counter. With a ``reward_term`` (``world_model.known_reward``) the
+member predicts the reward less that known function of the action, and the env adds it.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from powerkit.agents.ppo.batch_env import BatchStep, RolloutSummary
-from powerkit.envs.base import FORWARD_VELOCITY, TerminationFn
+from powerkit.envs.base import FORWARD_VELOCITY, RewardTermFn, TerminationFn
 from powerkit.envs.spaces import ObsScale
 from powerkit.errors import PowerkitError
 from powerkit.samplers.base import LevelScores, Sampler
@@ -58,6 +59,7 @@ class WorldModelEnv:
         action_space: Any,
         projection: Callable[[jax.Array], jax.Array] | None = None,
         forward_velocity_index: int | None = None,
+        reward_term: RewardTermFn | None = None,
     ):
         if termination_fn is None:
             raise PowerkitError("world_model: this env has no known termination function and a learned "
@@ -76,6 +78,9 @@ class WorldModelEnv:
         # Where the real env's observations hold the body's forward velocity: the step info
         # then reports the predicted one, so evaluators set it beside the real env's.
         self.forward_velocity_index = forward_velocity_index
+        # The reward's known part, added to the member's prediction on the action taken
+        # (None: the member predicts the whole reward).
+        self.reward_term = reward_term
 
     @property
     def default_params(self) -> WorldModelEnvParams:
@@ -105,7 +110,7 @@ class WorldModelEnv:
         params = self._params if params is None else params
         next_obs, reward, latent = step_member(self.member, member_params(params.ensemble, state.member),
                                                state.latent, state.obs, action)
-        return self._finish(key, state, next_obs, reward, latent, params)
+        return self._finish(key, state, action, next_obs, reward, latent, params)
 
     def step_batch(self, keys, states: WorldModelState, actions, params=None, capacity: int | None = None):
         """``step`` for a batch of envs: routing observations to member weights where the
@@ -128,10 +133,12 @@ class WorldModelEnv:
                 next_obs, reward = predict_gathered(self.member, params.ensemble, states.member, states.obs, actions)
             else:
                 next_obs, reward = routed(params.ensemble, states.member, states.obs, actions, capacity)
-        return jax.vmap(self._finish, (0, 0, 0, 0, None if latent is None else 0, None))(
-            keys, states, next_obs, reward, latent, params)
+        return jax.vmap(self._finish, (0, 0, 0, 0, 0, None if latent is None else 0, None))(
+            keys, states, actions, next_obs, reward, latent, params)
 
-    def _finish(self, key, state, next_obs, reward, latent, params):
+    def _finish(self, key, state, action, next_obs, reward, latent, params):
+        if self.reward_term is not None:
+            reward = reward + self.reward_term(action)
         if self.projection is not None:
             next_obs = self.projection(next_obs)
         terminated = self.termination_fn(next_obs)
