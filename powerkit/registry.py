@@ -346,3 +346,12 @@ def load_registry() -> Registry:
 def get_registry() -> Registry:
     """The process-wide registry, loaded once."""
     return load_registry()
+
+
+def env_rule(kind: str, env_id: str, registry: Registry | None = None) -> Any:
+    """The ``kind`` component named ``env_id`` built with no params (an env's ``termination``
+    rule, its ``reward_term``), or None if nobody registered one."""
+    registry = get_registry() if registry is None else registry
+    if env_id not in registry.names(kind):
+        return None
+    return registry.get(kind, env_id).build()

@@ -1,5 +1,7 @@
 """WorldModelEnv keeps the gymnax interface, and the batched env keeps the sampler's levels."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -324,3 +326,38 @@ def test_without_reward_term_subtracts_the_term_from_every_row(random_cartpole_d
     assert residual.frames is data.frames and without_reward_term(None, None) is None
     # Brax's control cost: -w·Σa² over the action's last axis.
     np.testing.assert_allclose(control_cost(jnp.array([[1.0, -2.0], [0.5, 0.0]]), 0.1), [-0.5, -0.025], atol=1e-7)
+
+
+def test_known_reward_trains_the_members_on_the_reward_less_the_term(monkeypatch, random_cartpole_data):
+    """The world-model stage under ``world_model.known_reward``: the rows the component trains
+    on (and the rows it is tested on) carry the reward less the env's term of their action,
+    and the ensemble records what its reward head models; off, the rows are the dataset's."""
+    from types import SimpleNamespace
+
+    from powerkit.manifest import load_manifest
+    from powerkit.stages import Dataset, WorldModelsStage
+
+    term = lambda action: -0.5 * jnp.asarray(action, jnp.float32)
+    seen = {}
+
+    class Recorder:
+        params = SimpleNamespace(test_max_transitions=0)  # no test split: nothing else to run
+
+        def train(self, ctx, data, ensemble):
+            seen["reward"] = data.reward
+            return SimpleNamespace(training={}, member=SimpleNamespace(obs_shape=(4,)))
+
+    data = random_cartpole_data
+    art = {"dataset": Dataset(full=data, train=data, ratio=100)}
+    ctx = SimpleNamespace(env=SimpleNamespace(env_id="stand-in", reward_term=term))
+    tiny = Path(__file__).parents[1] / "experiments/tiny/cartpole.yaml"
+    for known in (False, True):
+        stage = WorldModelsStage(load_manifest(tiny))
+        stage.m = stage.m.model_copy(update={"world_model": stage.m.world_model.model_copy(
+            update={"known_reward": known})})
+        monkeypatch.setattr(stage, "component", lambda name: Recorder())
+        ensemble = stage.run(ctx, art)
+        expected = data.reward + 0.5 * data.action if known else data.reward
+        np.testing.assert_allclose(seen["reward"], expected, atol=1e-6)
+        assert ("reward_modelled" in ensemble.training) is known
+    assert art["dataset"].train is data  # the agent's dataset (its start states) is untouched

@@ -47,13 +47,9 @@ ant_term = brax_control_cost("ant")
 
 def reward_term_for(env_id: str, registry=None) -> RewardTermFn | None:
     """The registered reward term of ``env_id``, or None if nobody registered one."""
-    if registry is None:
-        from powerkit.registry import get_registry
+    from powerkit.registry import env_rule
 
-        registry = get_registry()
-    if env_id not in registry.names("reward_term"):
-        return None
-    return registry.get("reward_term", env_id).build()
+    return env_rule("reward_term", env_id, registry)
 
 
 def without_reward_term(data, term: RewardTermFn):

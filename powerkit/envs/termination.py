@@ -86,13 +86,9 @@ def never_rule(params=None) -> TerminationFn:
 
 def termination_for(env_id: str, registry=None) -> TerminationFn | None:
     """The registered termination rule of ``env_id``, or None if nobody registered one."""
-    if registry is None:
-        from powerkit.registry import get_registry
+    from powerkit.registry import env_rule
 
-        registry = get_registry()
-    if env_id not in registry.names("termination"):
-        return None
-    return registry.get("termination", env_id).build()
+    return env_rule("termination", env_id, registry)
 
 
 def hopper_rule(params=None) -> TerminationFn:
