@@ -118,3 +118,44 @@ def test_one_program_plays_each_policy_as_it_plays_alone(cartpole_env):
     greedy = played["greedy"].returns
     assert greedy.shape == (2, episodes) and greedy[0].mean() > 2 * greedy[1].mean()
     assert not np.array_equal(greedy, played["sampled"].returns)
+
+
+def test_recording_an_episode_keeps_its_frames_not_every_steps_batch():
+    """``host_env_episodes(record=True)`` keeps the first episode's newest frames; a slice of a
+    step's observations would be a view holding every env's stack alive until that episode
+    ends (the 14 GB peak of a pixel cheetah evaluation). A host env that counts how many of the
+    observation batches it returned are still alive sees at most a few at once."""
+    import weakref
+
+    from powerkit.agents.policy import ZeroActionPolicy
+    from powerkit.envs.spaces import ActionSpec
+    from powerkit.evaluate.episodes import host_env_episodes
+
+    class HostEnv:
+        action_spec = ActionSpec(False, 1, (-1.0,), (1.0,))
+        max_steps = 30
+
+        def __init__(self):
+            self.returned, self.most_alive, self.t = [], 0, 0
+
+        def _obs(self, n):
+            obs = np.full((n, 4, 4, 6), self.t, np.uint8)
+            self.returned.append(weakref.ref(obs))
+            self.most_alive = max(self.most_alive, sum(r() is not None for r in self.returned))
+            return obs
+
+        def host_reset(self, keys):
+            return self._obs(len(keys)), None
+
+        def host_step(self, keys, state, action):
+            self.t += 1
+            n = len(keys)
+            done = np.full(n, self.t == self.max_steps)
+            return self._obs(n), None, np.ones(n), done, np.zeros(n, bool), {}
+
+    env = HostEnv()
+    result, frames = host_env_episodes(env, ZeroActionPolicy(env.action_spec), None, jax.random.PRNGKey(0), 8,
+                                       True, record=True)
+    assert frames.shape == (31, 4, 4, 3) and frames[-1, 0, 0, 0] == 30  # every step's newest frame
+    np.testing.assert_array_equal(result.returns, np.full((1, 8), 30.0))
+    assert env.most_alive <= 3, f"{env.most_alive} observation batches alive at once"

@@ -109,7 +109,9 @@ def host_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes
     alive = np.ones((seeds, episodes))
     ret, length, distance = (np.zeros((seeds, episodes)) for _ in range(3))
     reports_velocity = True
-    frames = [np.asarray(obs[0][..., -3:])] if record else None
+    # Copies: a slice of a step's observations is a view that would keep the whole batch
+    # alive (every env's stack, every step until the episode ends: 14 GB in a 1,000-step cheetah run).
+    frames = [np.array(obs[0][..., -3:])] if record else None
     for i in range(env.max_steps):
         if not alive.any():
             break
@@ -126,7 +128,7 @@ def host_env_episodes(env, policy: Policy, params: Any, key: jax.Array, episodes
         else:
             reports_velocity = False
         if record and alive[0, 0]:
-            frames.append(np.asarray(obs[0][..., -3:]))  # after a reset this is the new episode's: stop
+            frames.append(np.array(obs[0][..., -3:]))  # after a reset this is the new episode's: stop
         alive = alive * (1.0 - done)
     velocity = distance / np.maximum(length, 1.0) if reports_velocity else np.full_like(ret, np.nan)
     result = Episodes(ret, length, velocity)
