@@ -253,7 +253,7 @@ def test_episode_steps_truncates_the_agents_imagined_episodes_but_not_the_evalua
                                holdout_params=None)
     dataset = SimpleNamespace(start_obs=np.zeros((1, 4), np.float32))
     world_model = SimpleNamespace(project_observations=True, data_bounds_margin=None,
-                                  start_states="episode_starts", episode_steps=7)
+                                  start_states="episode_starts", episode_steps=7, known_reward=False)
     m, ctx = SimpleNamespace(world_model=world_model), SimpleNamespace(env=real)
     art = {"world_models": ensemble, "dataset": SimpleNamespace(train=dataset)}
 
