@@ -15,12 +15,17 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from powerkit.envs.base import RewardTermFn
+
+if TYPE_CHECKING:
+    from powerkit.data.transitions import Transitions
 
 # Brax 0.14's defaults (``ctrl_cost_weight`` of each env; every one reports the term as its
 # ``reward_ctrl`` metric, which tests/test_brax.py checks these against on real rollouts).
@@ -32,7 +37,9 @@ def control_cost(action: jax.Array, weight: float) -> jax.Array:
     return -weight * jnp.sum(jnp.square(action), axis=-1)
 
 
-def brax_control_cost(env_id: str):
+def brax_control_cost(env_id: str) -> Callable[..., RewardTermFn]:
+    """The ``reward_term`` factory of Brax's ``env_id``: its control cost at its default weight."""
+
     def build(params=None) -> RewardTermFn:
         return functools.partial(control_cost, weight=BRAX_CONTROL_COST_WEIGHTS[env_id])
 
@@ -52,7 +59,7 @@ def reward_term_for(env_id: str, registry=None) -> RewardTermFn | None:
     return env_rule("reward_term", env_id, registry)
 
 
-def without_reward_term(data, term: RewardTermFn):
+def without_reward_term(data: Transitions | None, term: RewardTermFn) -> Transitions | None:
     """``data`` (``Transitions``) with each row's reward less ``term`` of its action: what
     members learn under ``world_model.known_reward``. Frames are shared, not copied."""
     if data is None:
