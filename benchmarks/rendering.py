@@ -52,13 +52,13 @@ def main() -> None:
             view.render(q)
             end_to_end.append(time.perf_counter() - start)
         points, root_x = jax.device_get(view.geometry(np.asarray(q, np.float32)))
-        fixed, offsets = view.to_pixels(np.asarray(points, np.float64), np.asarray(root_x, np.float64))
+        fixed, ground = view.to_pixels(np.asarray(points, np.float64), np.asarray(root_x, np.float64))
         out = np.empty(view.frame_shape, np.uint8)
         draw_only = []
         for _ in range(args.repeats):
             start = time.perf_counter()
             for i in range(args.frames):
-                view.draw(fixed[i], int(offsets[i]), out)
+                view.draw(fixed[i], ground[i], out)
             draw_only.append(time.perf_counter() - start)
         fps, draw_fps = args.frames / statistics.median(end_to_end), args.frames / statistics.median(draw_only)
         rows.append([name, str(len(view.kinds)), f"{fps:,.0f}", f"{draw_fps:,.0f}"])

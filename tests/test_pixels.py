@@ -21,6 +21,12 @@ def cheetah():
     return sys, side_view(sys, PixelParams(), env_id="halfcheetah")
 
 
+def pixels_module():
+    from powerkit.envs import pixels
+
+    return pixels
+
+
 def _body_mask(view, frame):
     """Pixels of the robot: above the ground line and not sky."""
     horizon = int(view.params.size * (1 - view.params.ground_fraction))
@@ -50,6 +56,24 @@ def test_camera_follows_the_root_and_the_ground_shows_the_motion(cheetah):
     horizon = int(view.params.size * (1 - view.params.ground_fraction))
     np.testing.assert_array_equal(frames[0, :horizon], frames[2, :horizon])  # the body stays centred
     assert (frames[0, horizon + 1:] != frames[2, horizon + 1:]).any()  # the ground moved under it
+
+
+def test_the_ground_slides_by_fractions_of_a_pixel(cheetah):
+    # Slow data moves the ground a fraction of a pixel per step: rounded to whole pixels, most
+    # steps would show no motion, and the velocity (most of the reward) would not be in the frames.
+    sys, view = cheetah
+    px = view.params.view_width / view.params.size  # metres per pixel
+    q = np.repeat(np.asarray(sys.init_q)[None], 4, axis=0)
+    q[:, 0] += np.array([0.0, 0.1, 0.2, 1.0]) * px
+    ground = view.render(q)[:, int(view.params.size * (1 - view.params.ground_fraction)) + 1:].astype(int)
+    change = [np.abs(g - ground[0]).sum() for g in ground[1:]]
+    assert 0 < change[0] < change[1] < change[2]  # a tenth of a pixel shows, and more shows more
+    # Each column mixes the two stripe colours in the share each covers; a period on, the same.
+    rows = view.ground_rows(np.array([0.0, 0.25, 0.25 + view.period_px])).astype(int)
+    first, second = (np.array(c) for c in pixels_module()._GROUND)
+    assert ((rows >= np.minimum(first, second)) & (rows <= np.maximum(first, second))).all()
+    assert (rows[0] != rows[1]).any()
+    np.testing.assert_allclose(rows[1], rows[2], atol=1)
 
 
 def test_height_maps_to_rows_at_the_view_scale(cheetah):

@@ -20,6 +20,7 @@ import numpy as np
 
 from powerkit.envs.base import FORWARD_VELOCITY, RewardTermFn, TerminationFn
 from powerkit.envs.params import BraxEnvParams
+from powerkit.envs.pixels import SIDE_VIEW_VERSION
 from powerkit.envs.reward_terms import reward_term_for
 from powerkit.envs.spaces import ActionSpec, ObsScale
 from powerkit.envs.termination import termination_for
@@ -198,7 +199,8 @@ class PixelBraxEnv:
         return self.state_env.action_space()
 
     def describe(self) -> dict[str, Any]:
-        return {**self.state_env.describe(), "pixels": self.pixels, "cv2": version("opencv-python-headless")}
+        return {**self.state_env.describe(), "pixels": self.pixels, "side_view": SIDE_VIEW_VERSION,
+                "cv2": version("opencv-python-headless")}
 
 
 # Brax's locomotion envs observe ``q`` without the root's x (ant: x and y), then ``qd``: the

@@ -2,7 +2,11 @@
 
 The camera looks along the world y axis at the x–z plane and follows the root body's x;
 the ground is world-fixed, with stripes every ``mark_spacing`` metres, so that a still
-frame shows where the body stands on it and a stack of frames how fast it moves. Each
+frame shows where the body stands on it and a stack of frames how fast it moves. The stripes
+are drawn at the camera's exact sub-pixel position (each column the share of it that each
+stripe covers): at the speeds of slow data the ground moves a fraction of a pixel per step,
+and rounded to whole pixels that motion, which is most of HalfCheetah's reward, would not be
+in the frames at all. Each
 body's capsules, spheres and boxes are projected and filled in a colour of its own.
 
 Headless and host-side, the same on CPU and GPU machines: the geometry (forward kinematics
@@ -33,11 +37,16 @@ _MJ_GEOM_NAMES = {0: "plane", 1: "hfield", 2: "sphere", 3: "capsule", 4: "ellips
 
 # RGB (OpenCV draws whatever channel order it is given).
 _SKY = (214, 226, 236)
-_GROUND = ((132, 112, 92), (160, 140, 120))  # alternating stripes
+# Alternating stripes, contrasted so that a tenth of a pixel of motion changes the stripes'
+# edge columns by ~7 of 255.
+_GROUND = ((110, 90, 70), (180, 160, 140))
 _GROUND_LINE = (60, 50, 40)
 _BODY_PALETTE = ((230, 110, 40), (70, 170, 60), (40, 90, 200), (160, 60, 160), (200, 180, 30),
                  (200, 90, 90), (40, 140, 140), (160, 60, 50), (60, 150, 200))
 _SUBPIXEL_BITS = 4  # OpenCV's `shift`: coordinates in 1/16 px, so small limbs move smoothly
+# Part of a pixel env's describe() (so of the dataset cache key): frames drawn by another
+# version of the side view are drawn again, not served from the cache. 2: sub-pixel ground.
+SIDE_VIEW_VERSION = 2
 
 
 def _rotate(quat: jax.Array, vec: jax.Array) -> jax.Array:
@@ -64,7 +73,7 @@ class SideView:
     radius_px: tuple[int, ...]  # [G] sphere/capsule end radius, in 1/16 px
     thickness_px: tuple[int, ...]  # [G] capsule/cylinder line thickness, in px
     colors: tuple[tuple[int, int, int], ...]  # [G] RGB
-    background: np.ndarray  # [size, size + period, 3]: sky and ground stripes, sliced by the camera's x
+    background: np.ndarray  # [size, size, 3]: the sky and the ground line (stripes: ground_rows)
     period_px: float  # the ground pattern's period (two stripes) in px
     geometry: Any  # jitted q [N, q_size] -> (points [N, G, 8, 2] world x-z, root_x [N])
 
@@ -75,15 +84,15 @@ class SideView:
     def render(self, q: np.ndarray | jax.Array) -> np.ndarray:
         """``[N, size, size, 3]`` uint8 frames for the ``[N, q_size]`` positions ``q``."""
         points, root_x = jax.device_get(self.geometry(jnp.asarray(q, jnp.float32)))
-        fixed, offsets = self.to_pixels(np.asarray(points, np.float64), np.asarray(root_x, np.float64))
+        fixed, ground = self.to_pixels(np.asarray(points, np.float64), np.asarray(root_x, np.float64))
         frames = np.empty((len(root_x), *self.frame_shape), np.uint8)
         for i in range(len(root_x)):
-            self.draw(fixed[i], int(offsets[i]), out=frames[i])
+            self.draw(fixed[i], ground[i], out=frames[i])
         return frames
 
     def to_pixels(self, points: np.ndarray, root_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World x-z points ``[N, G, 8, 2]`` to OpenCV's fixed-point pixels (camera centred
-        on ``root_x`` ``[N]``), and each frame's offset into the ground pattern."""
+        on ``root_x`` ``[N]``), and each frame's row of ground stripes (``ground_rows``)."""
         size, width = self.params.size, self.params.view_width
         scale = size / width
         left = root_x - width / 2
@@ -91,17 +100,29 @@ class SideView:
         pix[..., 0] = (points[..., 0] - left[:, None, None]) * scale
         pix[..., 1] = self._horizon - points[..., 1] * scale
         fixed = np.round(pix * (1 << _SUBPIXEL_BITS)).astype(np.int32)
-        # The ground is world-fixed: its pattern slides by the camera's x, to the nearest pixel.
-        offsets = np.round(np.mod(left * scale, self.period_px)).astype(np.int64) % int(np.ceil(self.period_px))
-        return fixed, offsets
+        return fixed, self.ground_rows(left * scale)
+
+    def ground_rows(self, left_px: np.ndarray) -> np.ndarray:
+        """``[N, size, 3]`` uint8: the ground's colour in each column of each frame whose left
+        edge is at ``left_px`` ``[N]`` (world x in pixels). The ground is world-fixed, so its
+        stripes slide by the camera's x, sub-pixel: a column shows the mix of the two stripes
+        in the share each covers of it (box-filtered, as an anti-aliased edge is)."""
+        period, half = self.period_px, self.period_px / 2
+        # Measure of the second stripe in [0, t] of the pattern (the integral of the square wave).
+        covered = lambda t: half * np.floor(t / period) + np.clip(np.mod(t, period) - half, 0.0, half)
+        edges = left_px[:, None] + np.arange(self.params.size + 1)[None]
+        share = np.diff(covered(edges), axis=1)[..., None]  # [N, size, 1] in [0, 1]
+        first, second = (np.asarray(c, np.float64) for c in _GROUND)
+        return np.round(first + share * (second - first)).astype(np.uint8)
 
     @property
     def _horizon(self) -> float:  # the pixel row of z = 0
         return self.params.size * (1.0 - self.params.ground_fraction)
 
-    def draw(self, fixed: np.ndarray, offset: int, out: np.ndarray) -> None:
+    def draw(self, fixed: np.ndarray, ground: np.ndarray, out: np.ndarray) -> None:
         """One frame into ``out`` (``[size, size, 3]`` uint8) from ``to_pixels``' output for it."""
-        out[:] = self.background[:, offset:offset + self.params.size]
+        out[:] = self.background
+        out[int(self._horizon) + 1:] = ground
         for g, kind in enumerate(self.kinds):
             color = self.colors[g]
             if kind == _BOX:
@@ -119,17 +140,13 @@ class SideView:
 
 
 def _background(params: PixelParams) -> tuple[np.ndarray, float]:
-    """Sky above the ground line, stripes below, wide enough to slide over one period."""
+    """The sky and the ground line (each frame's stripes go below it), and the stripes' period in px."""
     size = params.size
-    scale = size / params.view_width
-    period = 2 * params.mark_spacing * scale
-    wide = size + int(np.ceil(period)) + 1
-    image = np.empty((size, wide, 3), np.uint8)
+    period = 2 * params.mark_spacing * size / params.view_width
+    image = np.empty((size, size, 3), np.uint8)
     image[:] = _SKY
     horizon = int(size * (1.0 - params.ground_fraction))
-    columns = np.arange(wide) + 0.5
-    stripe = (np.floor(columns / (period / 2)).astype(np.int64) % 2)
-    image[horizon:] = np.asarray(_GROUND, np.uint8)[stripe][None]
+    image[horizon + 1:] = _GROUND[0]
     image[horizon] = _GROUND_LINE
     return image, period
 
