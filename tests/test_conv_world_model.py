@@ -40,7 +40,8 @@ def rising_cheetah() -> Transitions:
     for e in range(40):
         speed = rng.uniform(-0.06, 0.06)  # metres per step: up to 1 px at 16 px per metre
         q = np.repeat(np.asarray(sys.init_q)[None], length + 1, 0)
-        q[:, 0] += rng.uniform(0, 1)
+        # Whole pixels along x (16 per metre): the ground's stripes stay crisp, the body is the task.
+        q[:, 0] += np.floor(rng.uniform(0, 1) * 16) / 16
         q[:, 1] += rng.uniform(-0.2, 0.2) + speed * np.arange(length + 1)
         frames = view.render(q)
         obs.append(frames[:-1])

@@ -101,9 +101,12 @@ def test_windowed_training_learns_motion_and_reward_over_several_steps(rising_ch
     rolled = np.asarray(jax.jit(open_loop, static_argnums=0)(member, params, jnp.asarray(w.obs, jnp.float32),
                                                               actions))  # [M, T, B, ...]
     target = np.swapaxes(np.asarray(w.next_obs, np.float32), 0, 1)[..., -3:] / 255
-    pixel = ((rolled[..., -3:] / 255 - target[None]) ** 2).mean((2, 3, 4, 5))  # [M, T]
+    # Above the ground line, where the body moves (each episode's ground stands still).
+    body = slice(0, int(SIZE * 0.8))
+    pixel = ((rolled[..., body, :, -3:] / 255 - target[None, ..., body, :, :]) ** 2).mean((2, 3, 4, 5))  # [M, T]
     # Copying the window's first frame for every step: the body moves on, the copy does not.
-    stale = ((np.asarray(w.obs, np.float32)[None, ..., -3:] / 255 - target) ** 2).mean((1, 2, 3, 4))  # [T]
+    stale = ((np.asarray(w.obs, np.float32)[None, ..., body, :, -3:] / 255 - target[..., body, :, :]) ** 2
+             ).mean((1, 2, 3, 4))  # [T]
     assert np.all(pixel[:, 1:] < stale[1:]), (pixel, stale)
 
     def reward_nmse(p):
