@@ -30,6 +30,10 @@
 # models 10-step imagined episodes (world_model.episode_steps=10: -126.7 [-226.6, -58.6]; on
 # this manifest's own data and models 1.9 [-51.5, 42.1]).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
+# The figures above are of frames whose ground slid by whole pixels; since d524068 it slides
+# sub-pixel with more contrast (docs/results.md, tenth sitting), and this conv member has not
+# been rerun on such frames. The latent members on them, with 20-step imagined episodes and
+# the known control cost, are in docs/results.md beside it.
 name: cheetah-visual
 seed: 0
 
