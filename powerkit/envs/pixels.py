@@ -6,8 +6,8 @@ frame shows where the body stands on it and a stack of frames how fast it moves.
 are drawn at the camera's exact sub-pixel position (each column the share of it that each
 stripe covers): at the speeds of slow data the ground moves a fraction of a pixel per step,
 and rounded to whole pixels that motion, which is most of HalfCheetah's reward, would not be
-in the frames at all. Each
-body's capsules, spheres and boxes are projected and filled in a colour of its own.
+in the frames at all. Each body's capsules, spheres and boxes are projected and filled in a
+colour of its own.
 
 Headless and host-side, the same on CPU and GPU machines: the geometry (forward kinematics
 of the generalized positions ``q``, then each geom's pose) is one jitted JAX function over a
