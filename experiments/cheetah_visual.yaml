@@ -31,9 +31,13 @@
 # this manifest's own data and models 1.9 [-51.5, 42.1]).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 # The figures above are of frames whose ground slid by whole pixels; since d524068 it slides
-# sub-pixel with more contrast (docs/results.md, tenth sitting), and this conv member has not
-# been rerun on such frames. The latent members on them, with 20-step imagined episodes and
-# the known control cost, are in docs/results.md beside it.
+# sub-pixel with more contrast (docs/results.md, tenth and eleventh sittings). On those frames
+# these conv members reach validation pixel MSE 4.4-4.6e-3 against 5.2e-3 (copy the last
+# frame) and 10.5e-3 (mean frame), reward MSE 0.044-0.049; their agent with 20-step imagined
+# episodes does not move (-159.1 [-219.2, -117.0]). The latent members (conv_latent, horizon 4,
+# batch 8, max_steps 5000, latent 256, known_reward, episode_steps 20) miss the copy one step
+# ahead in two of three members, and train two seeds that run (+943.8, +441.2) and one that
+# runs backwards (-3,364.9): IQM -659.9. Neither meets the forward-progress criterion.
 name: cheetah-visual
 seed: 0
 
