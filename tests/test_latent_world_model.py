@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from powerkit.envs.params import PixelParams
 from powerkit.envs.spaces import ActionSpec
 from powerkit.worldmodels.latent import LatentConvMember
 from powerkit.worldmodels.member import init_ensemble, member_params, open_loop
@@ -102,7 +103,7 @@ def test_windowed_training_learns_motion_and_reward_over_several_steps(rising_ch
                                                               actions))  # [M, T, B, ...]
     target = np.swapaxes(np.asarray(w.next_obs, np.float32), 0, 1)[..., -3:] / 255
     # Above the ground line, where the body moves (each episode's ground stands still).
-    body = slice(0, int(SIZE * 0.8))
+    body = slice(0, int(SIZE * (1.0 - PixelParams().ground_fraction)))
     pixel = ((rolled[..., body, :, -3:] / 255 - target[None, ..., body, :, :]) ** 2).mean((2, 3, 4, 5))  # [M, T]
     # Copying the window's first frame for every step: the body moves on, the copy does not.
     stale = ((np.asarray(w.obs, np.float32)[None, ..., body, :, -3:] / 255 - target[..., body, :, :]) ** 2
