@@ -38,6 +38,8 @@
 # batch 8, max_steps 5000, latent 256, known_reward, episode_steps 20) miss the copy one step
 # ahead in two of three members, and train two seeds that run (+943.8, +441.2) and one that
 # runs backwards (-3,364.9): IQM -659.9. Neither meets the forward-progress criterion.
+# Trained two epochs (max_steps 11250, 2,067 s) the latent members reach 3.9e-3 (all three
+# under the copy), and their agent does not run: IQM -198.7 at 200k steps, -212.6 at 400k.
 name: cheetah-visual
 seed: 0
 
