@@ -189,3 +189,47 @@ def test_the_latent_pipeline_trains_an_agent_in_latent_members_and_saves_them(la
     ensemble = load_ensemble(latent_run, world_model)
     assert isinstance(ensemble.member, LatentConvMember) and ensemble.member.horizon == 4
     assert ensemble.params.mean_logits.shape == (2, 64, 64, 3)
+
+
+@pytest.mark.parametrize("sampler_name", ["dr", "dr_step"])
+def test_a_latent_is_always_its_own_members_when_envs_change_level(rising_cheetah, sampler_name):
+    """An env that starts an episode in a new member starts from *that* member's latent of the
+    start frames, and (DR-Step) an env moved to another member mid-episode is handed over by
+    the new member's encoding of the frames it sees: a member never steps another's latent."""
+    from powerkit.samplers.dr import make_dr, make_dr_step
+    from powerkit.samplers.params import DRParams, DRStepParams
+    from powerkit.worldmodels.env import EnsembleBatchEnv, WorldModelEnv, WorldModelEnvParams
+    from powerkit.worldmodels.member import step_member
+
+    member = dataclasses.replace(tiny(), member_axis="map")
+    params = init_ensemble(member, jax.random.split(jax.random.PRNGKey(0), 3),
+                           rising_cheetah.batch(np.arange(8)))
+    starts = jnp.asarray(rising_cheetah.start_obs[:5])
+    wm_env = WorldModelEnv(member, WorldModelEnvParams(params, starts), lambda obs: jnp.asarray(False), 2, None, None)
+    sampler = make_dr(DRParams()) if sampler_name == "dr" else make_dr_step(DRStepParams())
+    env = EnsembleBatchEnv(wm_env, sampler, num_envs=6, routing="gather")
+    assert env.switches_latents == (sampler_name == "dr_step")
+    env_params = env.params
+    encode = lambda m, obs: member.latent_of(member_params(env_params.ensemble, m), obs)
+    step = jax.jit(env.step)
+    _, state = env.reset(jax.random.PRNGKey(1), env_params)
+    actions = jnp.asarray(rising_cheetah.action[:6])
+    moved = 0
+    for t in range(6):
+        out = step(jax.random.PRNGKey(10 + t), state, actions, env_params)
+        new = out.state.env
+        for i in range(6):
+            m = int(new.member[i])
+            if bool(out.done[i]):  # a new episode: its member's latent of its start frames
+                moved += m != int(out.level[i])
+                np.testing.assert_allclose(np.asarray(new.latent[i]), np.asarray(encode(m, new.obs[i])), atol=1e-5)
+            else:  # stepped by the member it was in, from that member's latent
+                stepped_in = int(out.level[i])
+                before = state.env.latent[i]
+                if stepped_in != int(state.env.member[i]):
+                    before = encode(stepped_in, state.env.obs[i])
+                _, _, want = step_member(member, member_params(env_params.ensemble, stepped_in), before,
+                                         state.env.obs[i], actions[i])
+                np.testing.assert_allclose(np.asarray(new.latent[i]), np.asarray(want), atol=1e-4)
+        state = out.state
+    assert moved > 0  # some episode did start in another member than the one before it

@@ -20,10 +20,10 @@ from powerkit.agents.ppo.batch_env import BatchStep, RolloutSummary
 from powerkit.envs.base import FORWARD_VELOCITY, RewardTermFn, TerminationFn
 from powerkit.envs.spaces import ObsScale
 from powerkit.errors import PowerkitError
-from powerkit.samplers.base import LevelScores, Sampler
+from powerkit.samplers.base import LevelScores, Sampler, keep_level
 from powerkit.samplers.scores import as_score
-from powerkit.worldmodels.member import (WorldModelMember, has_latent, member_params, num_members, predict_gathered,
-                                         start_latents, step_gathered, step_member)
+from powerkit.worldmodels.member import (WorldModelMember, has_latent, member_params, num_members, over_members,
+                                         predict_gathered, start_latents, step_gathered, step_member)
 from powerkit.worldmodels.routing import group_capacity, route_members
 
 
@@ -110,14 +110,24 @@ class WorldModelEnv:
         params = self._params if params is None else params
         next_obs, reward, latent = step_member(self.member, member_params(params.ensemble, state.member),
                                                state.latent, state.obs, action)
-        return self._finish(key, state, action, next_obs, reward, latent, params)
+        stepped, reward, terminated, truncated, info = self._advance(state, action, next_obs, reward, latent)
+        new_state = self._reset_where(key, stepped, terminated | truncated, state.member, params)
+        return new_state.obs, new_state, reward, terminated, truncated, info
 
     def step_batch(self, keys, states: WorldModelState, actions, params=None, capacity: int | None = None):
-        """``step`` for a batch of envs: routing observations to member weights where the
-        member offers it (``predict_routed``, see routing.py) and ``capacity`` is given, else
-        the gather path (each env fetches its member's weights). A member with a latent steps
-        its envs' latents, routed with their observations.
-        """
+        """``step`` for a batch of envs: ``advance_batch``, then every env whose episode
+        ended starts a new one in the same member (``reset_where_done``)."""
+        params = self._params if params is None else params
+        stepped, reward, terminated, truncated, info = self.advance_batch(states, actions, params, capacity)
+        new_states = self.reset_where_done(keys, stepped, terminated | truncated, states.member, params)
+        return new_states.obs, new_states, reward, terminated, truncated, info
+
+    def advance_batch(self, states: WorldModelState, actions, params=None, capacity: int | None = None):
+        """One step of a batch of envs, without resetting the ended ones: ``(stepped states,
+        reward, terminated, truncated, info)``. Observations are routed to member weights
+        where the member offers it (``predict_routed``, see routing.py) and ``capacity`` is
+        given, else the gather path (each env fetches its member's weights). A member with a
+        latent steps its envs' latents, routed with their observations."""
         params = self._params if params is None else params
         latent = states.latent
         if has_latent(self.member):
@@ -133,10 +143,16 @@ class WorldModelEnv:
                 next_obs, reward = predict_gathered(self.member, params.ensemble, states.member, states.obs, actions)
             else:
                 next_obs, reward = routed(params.ensemble, states.member, states.obs, actions, capacity)
-        return jax.vmap(self._finish, (0, 0, 0, 0, 0, None if latent is None else 0, None))(
-            keys, states, actions, next_obs, reward, latent, params)
+        return jax.vmap(self._advance, (0, 0, 0, 0, None if latent is None else 0))(
+            states, actions, next_obs, reward, latent)
 
-    def _finish(self, key, state, action, next_obs, reward, latent, params):
+    def reset_where_done(self, keys, states: WorldModelState, done, members, params=None) -> WorldModelState:
+        """Every env with ``done`` set starts a new episode in ``members`` (its new level):
+        a dataset start, with that member's latent of it where the member carries one."""
+        params = self._params if params is None else params
+        return jax.vmap(self._reset_where, (0, 0, 0, 0, None))(keys, states, done, members, params)
+
+    def _advance(self, state, action, next_obs, reward, latent):
         if self.reward_term is not None:
             reward = reward + self.reward_term(action)
         if self.projection is not None:
@@ -144,16 +160,28 @@ class WorldModelEnv:
         terminated = self.termination_fn(next_obs)
         time = state.time + 1
         truncated = time >= self.max_steps
-        done = terminated | truncated
-        reset_obs, reset_state = self.reset_to_member(key, state.member, params)
-        new_state = jax.tree.map(
-            lambda r, s: jnp.where(done, r, s), reset_state, WorldModelState(next_obs, state.member, time, latent)
-        )
         info = {"final_observation": next_obs, "member": state.member,
                 "terminated": terminated, "truncated": truncated}
         if self.forward_velocity_index is not None:
             info[FORWARD_VELOCITY] = next_obs[self.forward_velocity_index]
-        return new_state.obs, new_state, reward, terminated, truncated, info
+        return WorldModelState(next_obs, state.member, time, latent), reward, terminated, truncated, info
+
+    def _reset_where(self, key, state, done, member, params):
+        _, reset_state = self.reset_to_member(key, member, params)
+        return jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, state)
+
+    def handover_latents(self, states: WorldModelState, previous_members, params=None) -> WorldModelState:
+        """Envs whose level changed mid-episode (``states.member != previous_members``: DR-Step,
+        DR-Prob) carry a latent of the member they left, which means nothing to the new one:
+        the new member encodes the frames the agent sees now (the one thing members share).
+        Every member encodes every env's stack (the members' own convolutions, as
+        ``start_latents`` runs them) and each env keeps its member's."""
+        params = self._params if params is None else params
+        encode = over_members(self.member, lambda p, o: self.member.latent_of(p, o))
+        obs = jnp.broadcast_to(states.obs, (self.num_members, *states.obs.shape))
+        fresh = encode(params.ensemble, obs)[states.member, jnp.arange(states.obs.shape[0])]
+        switched = (states.member != previous_members)[:, None]
+        return states._replace(latent=jnp.where(switched, fresh, states.latent))
 
 
 def step_levels(sampler: Sampler, sampler_state, key, levels):
@@ -231,6 +259,9 @@ class EnsembleBatchEnv:
         if routing not in ("grouped", "gather"):
             raise PowerkitError(f"world_model.ensemble.routing: unknown routing {routing!r} (grouped, gather)")
         self.capacity = group_capacity(num_envs, self.num_levels) if routing == "grouped" else None
+        # A sampler that may change an env's level mid-episode hands a latent member's state over.
+        self.switches_latents = has_latent(env.member) and (sampler.step_level is not keep_level
+                                                            or sampler.step_levels is not None)
 
     @property
     def obs_scale(self) -> ObsScale:
@@ -275,15 +306,17 @@ class EnsembleBatchEnv:
         n = self.num_envs
         member = step_levels(self.sampler, state.sampler, k_level, state.env.member)
         env_state = state.env._replace(member=member)
-        obs, env_state, reward, terminated, truncated, info = self.env.step_batch(
-            jax.random.split(k_step, n), env_state, action, params, self.capacity
-        )
+        if self.switches_latents:
+            env_state = self.env.handover_latents(env_state, state.env.member, params)
+        stepped, reward, terminated, truncated, info = self.env.advance_batch(env_state, action, params, self.capacity)
         done = terminated | truncated
         new_member, sampler_state = self._sample_for(state.sampler, jax.random.split(k_sample, n), done, member)
-        env_state = env_state._replace(member=new_member)
+        # The new episode starts in its new member: a latent member's start latent is that
+        # member's own encoding of the start frames, not the one of the member it left.
+        env_state = self.env.reset_where_done(jax.random.split(k_step, n), stepped, done, new_member, params)
         started = state.episodes_started + self._count_started(new_member, done)
         state = state._replace(env=env_state, sampler=sampler_state, episodes_started=started)
-        return BatchStep(obs, state, reward, done, member, truncated & ~terminated, info["final_observation"])
+        return BatchStep(env_state.obs, state, reward, done, member, truncated & ~terminated, info["final_observation"])
 
     def on_rollout(self, state: EnsembleEnvState, rollout: RolloutSummary):
         score_state = state.score
