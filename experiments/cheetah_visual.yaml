@@ -40,6 +40,10 @@
 # runs backwards (-3,364.9): IQM -659.9. Neither meets the forward-progress criterion.
 # Trained two epochs (max_steps 11250, 2,067 s) the latent members reach 3.9e-3 (all three
 # under the copy), and their agent does not run: IQM -198.7 at 200k steps, -212.6 at 400k.
+# Those latent agents trained in an env that started each episode from the latent of the member
+# it left (fixed e3cd99c). Fixed, on the two-epoch latent members: DR -173.7 [-286.4, -71.9];
+# sampler.plugin=dr_prob sampler.params.p=0.1 +180.3 [-45.7, 473.5] (seeds +113.0, +473.5,
+# -45.7; +0.35 m/s): the best yet, not yet this manifest's default (docs/results.md).
 name: cheetah-visual
 seed: 0
 
