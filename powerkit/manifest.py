@@ -139,6 +139,13 @@ class EvaluateStage(StageSpec):
         "sampler state, shared world models), each evaluated on `params.episodes` real-env episodes; "
         "their returns are aggregated with rliable (IQM, mean, median, 95% bootstrap CIs).",
     )
+    first_seed: int = Field(
+        0, ge=0, description="Index of the first agent seed: the run trains seeds `first_seed` … "
+        "`first_seed + seeds - 1` of the run's seed sequence, so a later run adds seeds to a study: "
+        "`first_seed: 3, seeds: 3` trains the same agents as seeds 3-5 of `seeds: 6` (the dataset and "
+        "world models, keyed by the manifest seed, come from the stage cache). With one seed at 0 the "
+        "agent stage's key itself, as before this field.",
+    )
     seed_parallelism: Literal["auto", "vmap", "loop"] = Field(
         "auto", description="vmap: every seed in one vmapped program (the choice on a GPU, where memory "
         "allows); loop: one seed after another through one compiled single-seed program (2.5x faster "

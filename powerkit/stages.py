@@ -43,6 +43,7 @@ class StageContext:
     # training (hold-out early stopping). None when there is nothing to watch.
     agent_monitor: Callable[[dict, Any, Any], bool] | None = None
     seeds: int = 1  # agents the agent stage trains (evaluate.seeds)
+    first_seed: int = 0  # the first one's index in the run's seed sequence (evaluate.first_seed)
     vmap_seeds: bool = True  # in one vmapped program, or one after another (evaluate.seed_parallelism)
 
     def progress_callback(self, stage: str, total: int | None) -> Callable[..., None]:
@@ -299,7 +300,7 @@ class AgentStage(Stage):
         monitor = (lambda summary, params, policy: any([mon(summary, params, policy) for mon in monitors])) \
             if monitors else None
         ctx = dataclasses.replace(ctx, agent_monitor=monitor, seeds=self.m.evaluate.seeds,
-                                  vmap_seeds=vmap_seeds(self.m.evaluate.seed_parallelism))
+                                  first_seed=self.m.evaluate.first_seed, vmap_seeds=vmap_seeds(self.m.evaluate.seed_parallelism))
         trained = self.component("agent").train(ctx, self.inputs(ctx, art))
         holdout = next((mon.result() for mon in monitors if hasattr(mon, "result")), None)
         return Agent(trained, holdout)
@@ -333,6 +334,7 @@ class AgentStage(Stage):
                 "in_model_return_mean": last.get("episode_return_mean"),
                 "sampler": sampler,
                 "seeds": trained.seeds,
+                "first_seed": self.m.evaluate.first_seed,
                 "level_visit_fraction": last.get("sampler/visit_fraction"),
                 "episodes_started_per_level": np.sum(np.asarray(started, np.float64), 0).tolist() if started else None,
                 "sampler_weights_last": last.get("sampler/weights_last"),

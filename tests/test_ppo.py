@@ -61,6 +61,10 @@ def test_seeds_vmapped_and_looped_train_the_same_independent_agents(cartpole_env
     assert leaf.shape[0] == 2 and not np.allclose(leaf[0], leaf[1])
     assert jax.tree.leaves(vmapped.seed_params(1))[0].shape == leaf.shape[1:]
     assert len(vmapped.history[-1]["episode_return_mean_per_seed"]) == 2
+    # A later run at first_seed=1 adds seed 1 of this study, not a new agent (evaluate.first_seed).
+    second = train_ppo(cfg, env, key, network=network, seeds=1, first_seed=1)
+    for a, b in zip(jax.tree.leaves(second.params), jax.tree.leaves(looped.seed_params(1))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_normalize_obs_lets_ppo_reach_the_mountain_car_flag():

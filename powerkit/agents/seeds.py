@@ -13,6 +13,17 @@ def stack(trees: list) -> Any:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
+def seed_keys(key: jax.Array, seeds: int, first_seed: int = 0) -> jax.Array:
+    """The PRNG keys of agent seeds ``first_seed … first_seed + seeds - 1``: one key for one
+    seed, else ``[seeds]`` keys. Seed i's key is the same whatever ``seeds`` is (split is
+    prefix-stable), so a run at ``first_seed=3, seeds=3`` trains seeds 3-5 of ``seeds=6``.
+    A single seed at ``first_seed=0`` is the stage key itself, as it always was."""
+    if seeds == 1 and first_seed == 0:
+        return key
+    keys = jax.random.split(key, first_seed + seeds)[first_seed:]
+    return keys[0] if seeds == 1 else keys
+
+
 def seed_programs(init: Callable, chunk: Callable, seeds: int, vmap_seeds: bool,
                   shared_args: int = 0) -> tuple[Callable, Callable]:
     """Jitted ``init(keys, *shared) -> state`` and ``chunk(state, *shared) -> (state, out)``

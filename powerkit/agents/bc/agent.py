@@ -15,7 +15,7 @@ from powerkit.agents.actor_critic import ActorCriticAgent, init_actor_critic
 from powerkit.agents.base import AgentInputs
 from powerkit.agents.bc.params import BCParams
 from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
-from powerkit.agents.seeds import seed_programs
+from powerkit.agents.seeds import seed_keys, seed_programs
 from powerkit.errors import PowerkitError
 
 
@@ -70,7 +70,7 @@ class BCAgent(ActorCriticAgent):
 
         seeds = ctx.seeds
         init_fn, chunk_fn = seed_programs(init, chunk, seeds, ctx.vmap_seeds)
-        state = init_fn(jax.random.split(ctx.key, seeds) if seeds > 1 else ctx.key)
+        state = init_fn(seed_keys(ctx.key, seeds, ctx.first_seed))
         progress = ctx.progress_callback("agent", chunks)
         history = []
         for i in range(chunks):

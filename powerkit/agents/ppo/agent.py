@@ -28,7 +28,7 @@ class PPOAgent(ActorCriticAgent):
             progress(i, summary, step=summary["env_steps"])
             return stop
 
-        return train_ppo(self.params, env, ctx.key, network=network, seeds=ctx.seeds,
+        return train_ppo(self.params, env, ctx.key, network=network, seeds=ctx.seeds, first_seed=ctx.first_seed,
                          vmap_seeds=ctx.vmap_seeds, on_chunk=on_chunk)
 
 

@@ -21,7 +21,7 @@ import optax
 from powerkit.agents.policy import ActorCriticPolicy, TrainedAgent
 from powerkit.agents.ppo.batch_env import BatchEnv, RolloutSummary
 from powerkit.agents.ppo.params import PPOParams
-from powerkit.agents.seeds import seed_programs
+from powerkit.agents.seeds import seed_keys, seed_programs
 from powerkit.errors import PowerkitError
 
 
@@ -319,6 +319,7 @@ def train_ppo(
     *,
     network,
     seeds: int = 1,
+    first_seed: int = 0,
     vmap_seeds: bool = True,
     on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], bool | None] | None = None,
     stage: str = "agent",
@@ -329,14 +330,15 @@ def train_ppo(
     ``seeds > 1`` trains that many independent agents (own init, own env and sampler
     states; the env's weights are shared, not copied per seed): vmapped in one program,
     or with ``vmap_seeds=False`` one after another through the single-seed program, chunk
-    by chunk, so ``on_chunk`` sees the same stacked state either way. ``stage`` names the
+    by chunk, so ``on_chunk`` sees the same stacked state either way. ``first_seed`` picks
+    where in the seed sequence they start (``seed_keys``). ``stage`` names the
     pipeline stage in errors (NaN from the env, a non-finite loss).
     """
     plan = plan_ppo(cfg)
     init, update = make_ppo(cfg, env, network)
     chunk = make_chunk(update, plan.updates_per_chunk)
     env_params = env.params
-    keys = jax.random.split(key, seeds) if seeds > 1 else key
+    keys = seed_keys(key, seeds, first_seed)
     init, chunk = seed_programs(init, chunk, seeds, vmap_seeds, shared_args=1)
     state = init(keys, env_params)
     history = []
