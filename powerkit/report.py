@@ -105,6 +105,8 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
         "pictures": [str(path.parent / p) for p in visual_pictures_of(r) if (path.parent / p).exists()],
         "name": r["name"],
         "seed": int(r.get("seed", 0)),
+        "first_seed": int(agent.get("first_seed", 0)),  # newer results.json (evaluate.first_seed)
+        "settings": _run_settings(path.parent),
         "sweep": {k: v for k, v in sweep.items() if k not in _SHOWN_KEYS},
         "env": r.get("env") or ev.get("env"),
         # A run without a sampler (bc, online PPO) is labelled by its agent.
@@ -131,6 +133,60 @@ def _entry_of(path: Path, r: dict[str, Any]) -> dict[str, Any]:
         "aggregate": ev.get("aggregate"),
         "imagined": ev.get("imagined"),  # newer results.json, runs with world models
     }
+
+
+def _run_settings(run_dir: Path) -> dict[str, Any] | None:
+    """The run's manifest.yaml flattened to ``{dotted key: value}``, less what tells the draws
+    and the seeds of one setting apart (``seed``, ``evaluate.first_seed``) and the name (the
+    report warns about names on its own); None where the run directory has no readable one."""
+    import yaml
+
+    try:
+        data = yaml.safe_load((run_dir / "manifest.yaml").read_text())
+    except (OSError, yaml.YAMLError):
+        return None
+    if not isinstance(data, dict):
+        return None
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, value: Any) -> None:
+        if isinstance(value, dict) and value:
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        else:
+            flat[prefix] = value
+
+    walk("", data)
+    for key in ("name", "seed", "evaluate.first_seed"):
+        flat.pop(key, None)
+    return flat
+
+
+def _agent_ids(run: dict) -> set:
+    """Which agents of its draw a run trained: seed indices ``first_seed …``; a lone seed at
+    0 trained with the agent stage's own key, an agent of its own (``seed_keys``)."""
+    n, first = len(run["seed_return_means"]), run["first_seed"]
+    return {"stage key"} if n == 1 and first == 0 else set(range(first, first + n))
+
+
+def _pooling_warnings(label: str, runs: list[dict]) -> list[str]:
+    """What makes a cell's pooled seeds not independent draws of one setting: runs whose
+    manifests differ in more than the seed, or that trained the same agents twice."""
+    out = []
+    settings = [r["settings"] for r in runs if r["settings"] is not None]
+    keys = sorted({k for s in settings for k in s})
+    differ = [k for k in keys if len({json.dumps(s.get(k), sort_keys=True, default=str) for s in settings}) > 1]
+    if differ:
+        shown = ", ".join(differ[:5]) + (f" and {len(differ) - 5} more" if len(differ) > 5 else "")
+        out.append(f"{label} pools runs whose manifests differ in more than the seed ({shown}); "
+                   "report them from separate directories, or sweep the setting")
+    for i, a in enumerate(runs):
+        for b in runs[i + 1:]:
+            if a["seed"] == b["seed"] and a["settings"] == b["settings"] and _agent_ids(a) & _agent_ids(b):
+                out.append(f"{label}: {a['run_dir']} and {b['run_dir']} trained the same agents "
+                           f"(seed {a['seed']}, agent seeds {sorted(map(str, _agent_ids(a) & _agent_ids(b)))}), "
+                           "pooled twice; a run that adds seeds to a study sets evaluate.first_seed")
+    return out
 
 
 OPEN_LOOP_REPORTED = 10  # the horizon of the world-model table's open-loop column
@@ -196,6 +252,7 @@ def build_report(dirs: Iterable[Path]) -> dict[str, Any]:
             warnings.append(f"{label} pools runs of {len(names)} manifests "
                             f"({', '.join(names)}); report them from separate directories if they differ "
                             "in more than the seed")
+        warnings += _pooling_warnings(label, runs)
         returns.append({
             "env": env, "sampler": sampler, "ratio": ratio, "sweep": runs[0]["sweep"],
             "reference": runs[0]["trained_in"] == REFERENCE,

@@ -342,8 +342,10 @@ def test_report_warns_when_a_cell_pools_runs_of_different_manifests(sweep_run, t
 
 
 def write_run(root: Path, name: str, seed: int, sweep: dict | None, seed_means: list[float],
-              sampler: str = "dr", ratio: float = 5.0, sampled: bool = True) -> None:
-    """A minimal results.json; ``sweep=None`` and ``sampled=False`` are an older run's."""
+              sampler: str = "dr", ratio: float = 5.0, sampled: bool = True,
+              first_seed: int | None = None, manifest: str | None = None) -> None:
+    """A minimal results.json; ``sweep=None``, ``sampled=False`` and ``first_seed=None`` are an
+    older run's; ``manifest`` is the run directory's manifest.yaml, if any."""
     ev = {"env": "CartPole-v1", "return_mean": float(np.mean(seed_means)), "random_return_mean": 20.0,
           "seed_return_means": seed_means}
     if sampled:
@@ -352,8 +354,37 @@ def write_run(root: Path, name: str, seed: int, sweep: dict | None, seed_means: 
          "agent": {"sampler": sampler}, "world_models": {"train_loss": [1.0, 2.0], "val_loss": [1.0 + seed, 2.0]}}
     if sweep is not None:
         r["sweep"] = sweep
+    if first_seed is not None:
+        r["agent"]["first_seed"] = first_seed
     (root / name).mkdir(parents=True)
     (root / name / "results.json").write_text(json.dumps(r))
+    if manifest is not None:
+        (root / name / "manifest.yaml").write_text(manifest)
+
+
+def test_a_run_that_adds_seeds_pools_with_the_first_and_one_that_repeats_them_is_named(tmp_path, capsys):
+    from powerkit.evaluate.aggregate import aggregate_seeds
+
+    setting = "name: study\nseed: 0\nsampler:\n  plugin: dr_prob\n  params:\n    p: {p}\nevaluate:\n  seeds: 3\n"
+    added = setting.format(p=0.1) + "  first_seed: 3\n"
+    write_run(tmp_path / "more", "first", 0, {}, [1.0, 2.0, 3.0], "dr_prob", first_seed=0, manifest=setting.format(p=0.1))
+    write_run(tmp_path / "more", "added", 0, {}, [4.0, 5.0, 6.0], "dr_prob", first_seed=3, manifest=added)
+    assert main(["report", str(tmp_path / "more"), "--format", "json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    [row] = out["returns"]
+    assert out["warnings"] == [] and row["seeds"] == 6
+    assert row["iqm"] == aggregate_seeds(np.array([4.0, 5.0, 6.0, 1.0, 2.0, 3.0]))["iqm"]
+
+    # The same agents twice (no first_seed), and another p pooled as if it were a seed.
+    write_run(tmp_path / "twice", "a", 0, {}, [1.0, 2.0, 3.0], "dr_prob", first_seed=0, manifest=setting.format(p=0.1))
+    write_run(tmp_path / "twice", "b", 0, {}, [1.0, 2.0, 3.0], "dr_prob", first_seed=0, manifest=setting.format(p=0.1))
+    write_run(tmp_path / "twice", "c", 1, {}, [7.0, 8.0, 9.0], "dr_prob", first_seed=0, manifest=setting.format(p=0.2))
+    assert main(["report", str(tmp_path / "twice"), "--format", "json"]) == 0
+    warnings = json.loads(capsys.readouterr().out)["warnings"]
+    assert any("trained the same agents" in w and "twice/a" in w and "twice/b" in w and "'0', '1', '2'" in w
+               for w in warnings), warnings
+    assert any("differ in more than the seed (sampler.params.p)" in w for w in warnings), warnings
+    assert not any("twice/c" in w for w in warnings if "same agents" in w)  # another draw, not a repeat
 
 
 def test_report_rows_are_sweep_values_and_draws_are_shown_apart_and_pooled(tmp_path):
