@@ -43,7 +43,9 @@
 # Those latent agents trained in an env that started each episode from the latent of the member
 # it left (fixed e3cd99c). Fixed, on the two-epoch latent members: DR -173.7 [-286.4, -71.9];
 # sampler.plugin=dr_prob sampler.params.p=0.1 +180.3 [-45.7, 473.5] (seeds +113.0, +473.5,
-# -45.7; +0.35 m/s): the best yet, not this manifest's default; p=0.2 -144.0 (docs/results.md).
+# -45.7; +0.35 m/s); six seeds each (evaluate.first_seed=3): DR -222.5 [-374.5, -116.1],
+# DR-Prob p=0.1 +40.4 [-99.7, 279.1] at +0.28 m/s: the best yet, still below standing still,
+# not this manifest's default; p=0.2 -144.0 (three seeds; docs/results.md).
 name: cheetah-visual
 seed: 0
 
