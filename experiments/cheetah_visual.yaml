@@ -72,24 +72,36 @@ dataset:
       lr: 3.0e-4
 
 world_model:
-  plugin: conv
+  # Latent members (worldmodels/latent.py): the member steps a latent state and decodes it,
+  # trained on windows of 4 chained rows, so its own prediction is what it learns to go on from.
+  plugin: conv_latent
   ensemble:
     members: 3
   # As for the state models (experiments/halfcheetah.yaml): imagined episodes start at any
   # dataset frame, not only in the ~30 steps after a reset where the models are worst.
   start_states: all
+  # The reward is the env's own function of the action and the predicted state (the control
+  # cost is exact: members that underprice saturated actions were what the agent exploited).
+  known_reward: true
+  episode_steps: 20
   params:
     encoder_channels: [16, 32, 32]
     dynamics_hidden: [256]
     decoder_channels: 16
     reward_hidden: 128
-    batch_size: 32
+    latent_size: 256
+    horizon: 4
+    batch_size: 8
     lr: 5.0e-4
-    max_steps: 3000
+    max_steps: 11250
     eval_every: 1000
 
 sampler:
-  plugin: dr
+  # DR-Prob (resample the member with probability p each step) separates from DR on these
+  # members over six seeds (docs/results.md, fifteenth sitting).
+  plugin: dr_prob
+  params:
+    p: 0.1
 
 agent:
   plugin: ppo_rnn
