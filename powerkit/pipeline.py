@@ -24,7 +24,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from powerkit.cache import DEFAULT_CACHE, StageCache
 from powerkit.errors import PowerkitError
 from powerkit.manifest import ResolvedManifest
-from powerkit.rundir import RunLogger, atomic_write_text, write_json
+from powerkit.rundir import RunLogger, atomic_write_text, describe_host, write_json
 from powerkit.stages import STAGE_ORDER, STAGES, Stage, StageContext
 
 console = Console(stderr=True)
@@ -153,7 +153,7 @@ def assemble_results(resolved: ResolvedManifest, stages: list[Stage], artifacts:
     """``results.json``: each stage's own sections, and the run's timings."""
     # ``sweep``: what tells this cell from the others ({} outside a sweep), for reports to group by.
     results: dict[str, Any] = {"name": resolved.manifest.name, "seed": resolved.manifest.seed,
-                               "sweep": dict(sweep or {}), "physics": physics}
+                               "sweep": dict(sweep or {}), "physics": physics, "host": describe_host()}
     for stage in stages:
         results.update(stage.results(artifacts[stage.name], artifacts))
     ran = [stage.name for stage in stages if record.done(stage.name)]

@@ -9,12 +9,30 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+
+def describe_host() -> dict[str, Any]:
+    """The machine a run ran on, for ``results.json``: its numbers differ from another CPU's
+    (a float summed in another order moves a chaotic PPO run elsewhere) and so do its timings."""
+    import jax
+    import jaxlib
+
+    cpu = platform.processor() or platform.machine()
+    try:  # Linux names the CPU model only here.
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+            "devices": sorted({d.device_kind for d in jax.devices()})}
 
 
 def new_file_mode() -> int:

@@ -4,6 +4,7 @@ and resuming after a crash."""
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -66,6 +67,8 @@ def test_results_json_has_the_documented_shape(tiny_run):
     assert r["eval"]["env"] == "CartPole-v1" and r["eval"]["episodes"] == 20
     assert set(r["timings_s"]) == {"dataset", "world_models", "agent", "evaluate"}
     assert r["physics"]["library"] == "gymnax" and r["physics"]["env_id"] == "CartPole-v1"
+    assert r["host"]["cores"] >= 1 and r["host"]["cpu"] and r["host"]["jax"] == jax.__version__
+    assert r["host"]["devices"] == sorted({d.device_kind for d in jax.devices()})
 
 
 def test_agent_trained_only_in_world_models_beats_random_in_the_real_env(tiny_run):
