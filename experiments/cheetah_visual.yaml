@@ -5,47 +5,34 @@
 # beside the zero-action and random policies). Writes open_loop.png (real frames beside each
 # member's open-loop frames) and episode.gif (one real evaluation episode).
 #
-# CPU-sized (2 cores), chosen by measurement on this CPU, 2026-12-18. In a fresh clone and venv
-# the whole run took 4,192 s (70 minutes; pip install 111 s before it), nothing else running:
-# dataset 935 s, world models 1,066 s, agent 1,741 s, evaluation 413 s (docs/results.md).
-# Since (3895acd) the world models train each member by its own program on a CPU: 607 s for
-# the same models (docs/performance.md); evaluation adds ~110 s of imagined episodes (eval.imagined).
-# - Behaviour PPO: 1M steps, five checkpoints (returns -404.8 -> -221.0 -> 68.4 -> 8.3 ->
-#   148.7); 10,000 frames of whole episodes from each (10 envs, one round of 1,000 steps:
-#   collect_envs).
+# CPU-sized (2 cores), each size chosen by measurement (docs/performance.md, docs/results.md):
+# - Behaviour PPO: 1M steps, five checkpoints; 10,000 frames of whole episodes from each
+#   (10 envs, one round of 1,000 steps: collect_envs).
 # - World models: 3 members at narrow widths (encoder 16/32/32, dynamics 256, decoder 16;
 #   Table 6: 64/128/256, 256x2, 64): 639 training frames/s at batch 32 against 353 at
-#   16/32/64 and decoder 32 (benchmarks/visual_world_model.py, quiet machine). 3 epochs
-#   (4,218 steps, the cap): validation pixel MSE 3.9-4.0e-3 against 4.7e-3 for copying the
-#   last frame and 7.6e-3 for the mean frame.
+#   16/32/64 and decoder 32 (benchmarks/visual_world_model.py). 3,000 steps.
 # - Agent: the conv torso's gradient is the cost (547 frames/s for ARLBench's torso on stacks
-#   of three); newest frame and 16/32/32 + 256 run it 5.3x faster, which buys PPO's 4 epochs.
-#   The stage runs ~350 imagined steps/s (46 before powerkit.layers.Conv: XLA:CPU slowed the
-#   convolutions' gradients inside PPO's scans, benchmarks/conv_in_loops.py). Result: the
-#   agent moves forward (+0.11 m/s against the zero-action policy's +0.05) but its IQM return,
-#   -4.6 [-78.5, 75.5], does not beat the zero-action policy's 48.0: it pays the control cost.
-# Not better (2026-12-18, docs/results.md): faster behaviour data and a 2.5 m view
-# (dataset.params.ppo.total_timesteps=2000000 env.params.pixels.view_width=2.5: IQM -19.8
-# [-94.8, 28.9], every imagined episode pays ~2.7/step whatever the policy), and on those
-# models 10-step imagined episodes (world_model.episode_steps=10: -126.7 [-226.6, -58.6]; on
-# this manifest's own data and models 1.9 [-51.5, 42.1]).
+#   of three); the newest frame and 16/32/32 + 256 run it 5.3x faster, which buys PPO's 4
+#   epochs at 200k imagined steps (~350 steps/s through powerkit.layers.Conv).
+# Measured:
+# - 2-core Intel Xeon (2026-12-18), a fresh clone and venv, nothing else running: 70 minutes;
+#   IQM -4.6 [-78.5, 75.5] at +0.11 m/s.
+# - 2-core AMD EPYC (2026-12-24): the same manifest draws another dataset there (another CPU's
+#   floats move the behaviour PPO elsewhere: returns -396 -> 363 against -405 -> 149) and runs
+#   ~2.5x faster: dataset 349 s, world models 312 s, agent 926 s, evaluation ~300 s alone;
+#   validation pixel MSE 4.65-4.69e-3 against 5.01e-3 (copy the last frame) and 9.80e-3 (mean
+#   frame); IQM +25.4 [1.2, 49.7] at +0.03 m/s, its agent acting near zero (each member gives
+#   every policy about the same whole-episode return).
+# Neither beats the zero-action policy's 48.0 [47.4, 48.5]: the forward-progress criterion is
+# not met. The best other setting measured is latent members with DR-Prob:
+#   world_model.plugin=conv_latent world_model.params.horizon=4 world_model.params.batch_size=8
+#   world_model.params.max_steps=11250 world_model.params.latent_size=256
+#   world_model.known_reward=true world_model.episode_steps=20 sampler.plugin=dr_prob
+#   sampler.params.p=0.1
+# On the Xeon's data: six seeds IQM +40.4 [-99.7, 279.1] at +0.28 m/s (DR on the same members
+# -222.5 [-374.5, -116.1]); on the EPYC's, a fresh clone in 42 minutes: -292.4 [-528.3, -106.3]
+# (the members pay the agents +148 ... +753 per imagined episode for real -106 ... -528).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
-# The figures above are of frames whose ground slid by whole pixels; since d524068 it slides
-# sub-pixel with more contrast (docs/results.md, tenth and eleventh sittings). On those frames
-# these conv members reach validation pixel MSE 4.4-4.6e-3 against 5.2e-3 (copy the last
-# frame) and 10.5e-3 (mean frame), reward MSE 0.044-0.049; their agent with 20-step imagined
-# episodes does not move (-159.1 [-219.2, -117.0]). The latent members (conv_latent, horizon 4,
-# batch 8, max_steps 5000, latent 256, known_reward, episode_steps 20) miss the copy one step
-# ahead in two of three members, and train two seeds that run (+943.8, +441.2) and one that
-# runs backwards (-3,364.9): IQM -659.9. Neither meets the forward-progress criterion.
-# Trained two epochs (max_steps 11250, 2,067 s) the latent members reach 3.9e-3 (all three
-# under the copy), and their agent does not run: IQM -198.7 at 200k steps, -212.6 at 400k.
-# Those latent agents trained in an env that started each episode from the latent of the member
-# it left (fixed e3cd99c). Fixed, on the two-epoch latent members: DR -173.7 [-286.4, -71.9];
-# sampler.plugin=dr_prob sampler.params.p=0.1 +180.3 [-45.7, 473.5] (seeds +113.0, +473.5,
-# -45.7; +0.35 m/s); six seeds each (evaluate.first_seed=3): DR -222.5 [-374.5, -116.1],
-# DR-Prob p=0.1 +40.4 [-99.7, 279.1] at +0.28 m/s: the best yet, still below standing still,
-# not this manifest's default; p=0.2 -144.0 (three seeds; docs/results.md).
 name: cheetah-visual
 seed: 0
 
@@ -72,36 +59,24 @@ dataset:
       lr: 3.0e-4
 
 world_model:
-  # Latent members (worldmodels/latent.py): the member steps a latent state and decodes it,
-  # trained on windows of 4 chained rows, so its own prediction is what it learns to go on from.
-  plugin: conv_latent
+  plugin: conv
   ensemble:
     members: 3
   # As for the state models (experiments/halfcheetah.yaml): imagined episodes start at any
   # dataset frame, not only in the ~30 steps after a reset where the models are worst.
   start_states: all
-  # The reward is the env's own function of the action and the predicted state (the control
-  # cost is exact: members that underprice saturated actions were what the agent exploited).
-  known_reward: true
-  episode_steps: 20
   params:
     encoder_channels: [16, 32, 32]
     dynamics_hidden: [256]
     decoder_channels: 16
     reward_hidden: 128
-    latent_size: 256
-    horizon: 4
-    batch_size: 8
+    batch_size: 32
     lr: 5.0e-4
-    max_steps: 11250
+    max_steps: 3000
     eval_every: 1000
 
 sampler:
-  # DR-Prob (resample the member with probability p each step) separates from DR on these
-  # members over six seeds (docs/results.md, fifteenth sitting).
-  plugin: dr_prob
-  params:
-    p: 0.1
+  plugin: dr
 
 agent:
   plugin: ppo_rnn
