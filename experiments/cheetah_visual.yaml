@@ -31,7 +31,9 @@
 #   sampler.params.p=0.1
 # On the Xeon's data: six seeds IQM +40.4 [-99.7, 279.1] at +0.28 m/s (DR on the same members
 # -222.5 [-374.5, -116.1]); on the EPYC's, a fresh clone in 42 minutes: -292.4 [-528.3, -106.3]
-# (the members pay the agents +148 ... +753 per imagined episode for real -106 ... -528).
+# (the members pay the agents +148 ... +753 per imagined episode for real -106 ... -528),
+# where latent members with DR (sampler.plugin=dr) give +60.9 [-223.0, 346.3] at +0.25 m/s:
+# three seeds do not tell the samplers apart from the draw of data and members.
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
