@@ -40,6 +40,11 @@ def dataset_key(data: dict, version: int = 1, physics: dict | None = None) -> st
     return _digest(key if version == 1 else {**key, "format": version})
 
 
+# world_model.params keys added after ensembles were cached, with the value that trains as
+# before they existed (conv_latent's reward head on the transition).
+PARAMS_ADDED_LATER = {"reward_input": "transition"}
+
+
 def world_models_key(data: dict, dataset: str, version: int = 1) -> str:
     """The ensemble's key: its dataset's key, the subsample it trains on, its own section."""
     params = dict(data["dataset"].get("params") or {})
@@ -50,6 +55,11 @@ def world_models_key(data: dict, dataset: str, version: int = 1) -> str:
                    if k not in ("project_observations", "data_bounds_margin", "start_states", "episode_steps")}
     if not world_model.get("known_reward"):  # off: the keys of ensembles trained before it existed
         world_model.pop("known_reward", None)
+    # Params added later, at the value that behaves as before they existed: the old keys.
+    params = {k: v for k, v in dict(world_model.get("params") or {}).items()
+              if PARAMS_ADDED_LATER.get(k, object()) != v}
+    if world_model.get("params") is not None:
+        world_model["params"] = params
     ensemble = {k: v for k, v in dict(world_model.get("ensemble") or {}).items() if k != "routing"}
     world_model["ensemble"] = ensemble
     key = {"dataset": dataset, "subsample": subsample, "world_model": world_model}

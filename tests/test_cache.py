@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
+
 from powerkit.cache import StageCache, dataset_key, stage_keys, world_models_key
-from powerkit.stages import DatasetStage, WorldModelsStage
+from powerkit.stages import DatasetStage, WorldModelsStage, keyed_manifest
 
 
 def manifest_with_dataset_file(path) -> dict:
@@ -98,3 +100,21 @@ def test_a_run_leaves_a_compilation_cache_the_process_chose_alone(tmp_path):
     assert chosen
     use_compilation_cache(tmp_path / "xla")
     assert jax.config.jax_compilation_cache_dir == chosen
+
+
+def test_a_param_added_later_keeps_the_old_key_at_its_old_behaviour():
+    """conv_latent members cached before ``reward_input`` existed trained its ``transition``
+    head: that value keys as the param's absence did, and ``next_latent`` is another key."""
+    from powerkit.manifest import load_manifest
+
+    def key(*overrides):
+        resolved = load_manifest("experiments/tiny/cheetah_visual_latent.yaml", list(overrides))
+        data = keyed_manifest(resolved)
+        old = json.loads(json.dumps(data))
+        del old["world_model"]["params"]["reward_input"]
+        return (world_models_key(data, "d", WorldModelsStage.version),
+                world_models_key(old, "d", WorldModelsStage.version))
+
+    now, before = key()
+    assert now == before
+    assert key("world_model.params.reward_input=next_latent")[0] != now

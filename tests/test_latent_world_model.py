@@ -83,13 +83,15 @@ def test_the_member_steps_its_latent_and_never_rereads_its_frames(rising_cheetah
     assert LatentConvMember.from_json(member.to_json()) == member
 
 
-def test_windowed_training_learns_motion_and_reward_over_several_steps(rising_cheetah):
+@pytest.mark.parametrize("reward_input", ["transition", "next_latent"])
+def test_windowed_training_learns_motion_and_reward_over_several_steps(rising_cheetah, reward_input):
     """Two members trained on windows of 3: three latent steps from a real stack on held-out
     episodes predict the reward (the vertical speed, which no single frame shows) and each
-    step's frame better than the mean frame."""
+    step's frame better than the mean frame — with the reward head on the transition, and on
+    the stepped latent alone."""
     train = rising_cheetah.rows(np.flatnonzero(rising_cheetah.episode_id < 32))
     val = rising_cheetah.rows(np.flatnonzero(rising_cheetah.episode_id >= 32))
-    member = dataclasses.replace(tiny(3), member_axis="map")
+    member = dataclasses.replace(tiny(3, reward_input=reward_input), member_axis="map")
     cfg = EnsembleTrainingParams(lr=2e-3, batch_size=8, feed="host")
     init_keys, data_keys = member_keys_for(jax.random.PRNGKey(0), 2)
     params, history, _ = train_members(member, cfg, train, val, train.batch(np.arange(len(train))), init_keys,
@@ -120,6 +122,11 @@ def test_windowed_training_learns_motion_and_reward_over_several_steps(rising_ch
 
     nmse = np.asarray([reward_nmse(member_params(params, m)) for m in range(2)])
     assert np.all(nmse < 0.75), nmse
+    # What the head reads: the latent (32 wide) under next_latent, the dynamics' hidden layer
+    # over (latent, action) (64) under transition; the next latent comes from the latter either way.
+    head_input = {"transition": 64, "next_latent": 32}[reward_input]
+    shapes = sorted(v["kernel"].shape for v in member_params(params, 0).dynamics["params"].values())
+    assert shapes == sorted([(32 + 2, 64), (64, 32), (head_input, 32), (32, 1)])
 
 
 def test_an_env_in_latent_members_resets_from_their_start_latents_and_routes_them(rising_cheetah):

@@ -10,7 +10,8 @@ frames blur within ~5 steps and are noise by ~50, and its reward head then pays 
                                            a dense layer to ``latent_size`` (tanh: bounded,
                                            so 1,000 steps cannot run away)
     z = MLP([s_t, a_t])                    the same fully connected dynamics
-    s_{t+1} = tanh(Dense(z)),  r_t = reward_head(z)
+    s_{t+1} = tanh(Dense(z)),  r_t = reward_head(z)      (reward_input: transition)
+                              or reward_head(s_{t+1})     (reward_input: next_latent)
     frame_{t+1} = decode(s_{t+1})          the same decoder, to the whole frame (a sigmoid
                                            around the mean frame of the data)
 
@@ -60,13 +61,22 @@ class LatentDynamics(nn.Module):
     hidden: tuple[int, ...]
     reward_hidden: int
     latent_size: int
+    reward_input: str = "transition"  # or "next_latent": the head reads the stepped latent alone
 
     @nn.compact
     def __call__(self, latent: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
         z = jnp.concatenate([latent, action], -1)
         for width in self.hidden:
             z = nn.relu(nn.Dense(width)(z))
-        reward = nn.Dense(1)(nn.relu(nn.Dense(self.reward_hidden)(z)))[..., 0]
+
+        def reward_head(x):
+            return nn.Dense(1)(nn.relu(nn.Dense(self.reward_hidden)(x)))[..., 0]
+
+        if self.reward_input == "next_latent":
+            next_latent = jnp.tanh(nn.Dense(self.latent_size)(z))
+            return next_latent, reward_head(next_latent)
+        # Layers made in this order so that members saved before reward_input existed load.
+        reward = reward_head(z)
         return jnp.tanh(nn.Dense(self.latent_size)(z)), reward
 
 
@@ -93,6 +103,7 @@ class LatentConvParams(NamedTuple):
     mean_logits: jax.Array  # [H, W, 3] logits of the mean frame of the rows init saw (fixed)
 
 
+REWARD_INPUTS = ("transition", "next_latent")
 MEAN_FRAME_CLIP = 0.02  # the mean frame's values kept inside [c, 1 - c]: finite logits
 
 
@@ -103,11 +114,15 @@ class LatentConvMember(FrameMemberShape):
     latent_size: int = 256
     horizon: int = 8  # chained rows per training window
     consistency: float = 1.0  # weight of the latent consistency term
+    reward_input: str = "transition"  # what the reward head reads (params.reward_input)
 
     def __post_init__(self):
         super().__post_init__()
         if self.latent_size < 1 or self.horizon < 1:
             raise PowerkitError("world_model.params: latent_size and horizon must be at least 1")
+        if self.reward_input not in REWARD_INPUTS:
+            raise PowerkitError(f"world_model.params.reward_input: {self.reward_input!r} is not one of "
+                                f"{', '.join(REWARD_INPUTS)}")
 
     @property
     def encoder_net(self) -> LatentEncoder:
@@ -115,7 +130,7 @@ class LatentConvMember(FrameMemberShape):
 
     @property
     def dynamics_net(self) -> LatentDynamics:
-        return LatentDynamics(tuple(self.dynamics_hidden), self.reward_hidden, self.latent_size)
+        return LatentDynamics(tuple(self.dynamics_hidden), self.reward_hidden, self.latent_size, self.reward_input)
 
     @property
     def decoder_net(self) -> LatentDecoder:
@@ -194,19 +209,20 @@ class LatentConvMember(FrameMemberShape):
 
     def to_json(self) -> dict:
         return {**self.shape_json(), "latent_size": self.latent_size, "horizon": self.horizon,
-                "consistency": self.consistency}
+                "consistency": self.consistency, "reward_input": self.reward_input}
 
     @classmethod
     def from_json(cls, d: dict) -> LatentConvMember:
         return cls(**cls.shape_from_json(d), latent_size=d["latent_size"], horizon=d["horizon"],
-                   consistency=d["consistency"])
+                   consistency=d["consistency"], reward_input=d.get("reward_input", "transition"))
 
 
 def make_latent_member(params, obs_shape: tuple[int, ...], action: ActionSpec) -> LatentConvMember:
     check_frame_shape(tuple(obs_shape))
     return LatentConvMember(tuple(obs_shape), action, tuple(params.encoder_channels), tuple(params.dynamics_hidden),
                             params.decoder_channels, params.reward_hidden, params.decoder,
-                            latent_size=params.latent_size, horizon=params.horizon, consistency=params.consistency)
+                            latent_size=params.latent_size, horizon=params.horizon, consistency=params.consistency,
+                            reward_input=params.reward_input)
 
 
 def make_latent_world_model(params, registry=None):

@@ -112,3 +112,8 @@ class LatentConvWorldModelParams(ConvWorldModelParams):
     consistency: float = Field(
         1.0, ge=0, description="Weight of the latent consistency term: each stepped latent against the "
         "encoding of the real stack it should match (gradients stopped on the target).")
+    reward_input: Literal["transition", "next_latent"] = Field(
+        "transition", description="What the reward head reads: transition: the dynamics' hidden layer "
+        "over (latent, action), so the action reaches the reward directly; next_latent: the stepped latent "
+        "alone (PlaNet, Dreamer), which is held to the encoding of the real next stack, so an action is "
+        "paid only through the state it leads to. The control cost of known_reward is added either way.")
