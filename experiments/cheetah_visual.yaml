@@ -33,7 +33,9 @@
 # -222.5 [-374.5, -116.1]); on the EPYC's, a fresh clone in 42 minutes: -292.4 [-528.3, -106.3]
 # (the members pay the agents +148 ... +753 per imagined episode for real -106 ... -528),
 # where latent members with DR (sampler.plugin=dr) give +60.9 [-223.0, 346.3] at +0.25 m/s:
-# three seeds do not tell the samplers apart from the draw of data and members.
+# three seeds do not tell the samplers apart from the draw of data and members. The best on the
+# EPYC's data: those latent members with world_model.params.reward_input=next_latent and DR,
+# six seeds +190.4 [-110.7, 552.7] at +0.43 m/s (2026-12-24, seventeenth sitting).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
