@@ -223,10 +223,6 @@ class Manifest(BaseModel):
         if "early_stopping" in self.agent.model_fields_set and holdout == 0:
             problems.append((("agent", "early_stopping"),
                              "needs hold-out members: set world_model.ensemble.holdout > 0"))
-        if holdout > 0 and self.evaluate.seeds > 1:
-            problems.append((("evaluate", "seeds"),
-                             "hold-out early stopping selects one checkpoint per run and is not "
-                             "available with several seeds yet: use seeds: 1, or holdout: 0"))
         return problems
 
 

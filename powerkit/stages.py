@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from powerkit.cache import dataset_key, world_models_key
@@ -291,7 +292,8 @@ class AgentStage(Stage):
         if ensemble is not None and ensemble.holdout_params is not None:
             # Hold-out returns stand in for real ones (selection, the gap): whole episodes.
             env = agent_model_env(self.m, ctx, art, holdout=True, whole_episodes=True)
-            monitors.append(HoldoutMonitor(env, self.m.agent.early_stopping, ctx.run_dir, ctx.logger, ctx.key))
+            monitors.append(HoldoutMonitor(env, self.m.agent.early_stopping, ctx.run_dir, ctx.logger, ctx.key,
+                                           self.m.evaluate.seeds))
         return monitors
 
     def run(self, ctx, art):
@@ -366,11 +368,11 @@ class EvaluateStage(Stage):
             evaluation = evaluate(trained)
             evaluation["checkpoint"] = f"last (step {trained.env_steps})"
         else:
-            step = agent.holdout["selected_step"]
-            selected = dataclasses.replace(trained, params=load_checkpoint(
-                ctx.run_dir / "checkpoints" / f"agent-{step}.msgpack", trained.params))
+            steps = selected_steps(agent.holdout, trained)
+            selected = dataclasses.replace(trained, params=selected_params(ctx.run_dir, trained, steps))
             evaluation = evaluate(selected)
-            evaluation["checkpoint"] = f"selected (step {step})"
+            evaluation["checkpoint"] = (f"selected (step {steps[0]})" if len(steps) == 1 else
+                                        f"selected (steps {', '.join(map(str, steps))})")
             last = evaluate(trained)
             evaluation["last_checkpoint_return_mean"] = last["return_mean"]
             # An evaluate plugin need not report sampled actions (only return_mean is required).
@@ -395,6 +397,29 @@ class EvaluateStage(Stage):
 
 
 STAGES: tuple[type[Stage], ...] = (DatasetStage, WorldModelsStage, AgentStage, EvaluateStage)
+
+
+def selected_steps(holdout: dict, trained) -> list[int]:
+    """The checkpoint step hold-out selection chose for each seed (``holdout.json``; a run
+    written before several seeds were allowed has ``selected_step`` alone). A seed that
+    reached no evaluation interval keeps its last params."""
+    steps = holdout.get("selected_steps") or [holdout["selected_step"]]
+    return [trained.env_steps if step is None else int(step) for step in steps]
+
+
+def selected_params(run_dir: Path, trained, steps: list[int]):
+    """``trained.params`` with seed ``s`` taken from the checkpoint of ``steps[s]`` (each
+    checkpoint holds every seed; the last params need no file)."""
+    def at(step):
+        if step == trained.env_steps and not (run_dir / "checkpoints" / f"agent-{step}.msgpack").exists():
+            return trained.params
+        return load_checkpoint(run_dir / "checkpoints" / f"agent-{step}.msgpack", trained.params)
+
+    loaded = {step: at(step) for step in set(steps)}
+    if trained.seeds == 1:
+        return loaded[steps[0]]
+    return jax.tree.map(lambda *leaves: jnp.stack([leaf[s] for s, leaf in enumerate(leaves)]),
+                        *[loaded[step] for step in steps])
 
 
 def agent_model_env(m, ctx, art, holdout: bool, whole_episodes: bool = False):

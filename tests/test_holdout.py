@@ -129,12 +129,69 @@ def test_holdout_monitor_selects_the_checkpoint_the_members_agree_is_best(tmp_pa
     stops = [monitor({"env_steps": step}, jnp.int32(action), PushPolicy())
              for step, action in [(100, 1), (200, 0), (300, 1), (400, 1)]]
     assert stops == [False, False, False, True]
-    curve = monitor.stopping.curve
+    curve = monitor.stopping[0].curve
     assert [c["member_returns"] for c in curve] == [[5.0, 10.0], [20.0, 20.0], [5.0, 10.0], [5.0, 10.0]]
     assert curve[0]["holdout_lcb"] == 7.5 - 2.5  # population std of [5, 10]: 2.5 (the sample std is 3.54)
     result = monitor.result()
-    assert result["selected_step"] == 200 and result["members"] == 2
+    assert result["selected_step"] == 200 and result["selected_steps"] == [200] and result["members"] == 2
     assert "stopped after 2 intervals" in result["reason"]
     assert int(load_checkpoint(tmp_path / "checkpoints" / "agent-200.msgpack", jnp.int32(7))) == 0
     assert int(load_checkpoint(tmp_path / "checkpoints" / "agent-300.msgpack", jnp.int32(7))) == 1
     assert [row[:2] for row in logged] == [("holdout", 100), ("holdout", 200), ("holdout", 300), ("holdout", 400)]
+
+
+def test_holdout_monitor_selects_each_seeds_own_checkpoint_and_stops_when_all_are_patient(tmp_path):
+    """Two seeds in the push/stay members: seed 0 stays at step 100, seed 1 at step 200. Each
+    seed gets its own selection; patience 2 ends seed 0 at step 300 but training goes on until
+    seed 1's patience runs out too (step 400), and seed 0's choice stands though it stays at
+    400 again. One checkpoint per step holds both seeds, and the evaluate stage's
+    ``selected_params`` stacks seed 0 from step 100 with seed 1 from step 200."""
+    from dataclasses import dataclass
+    from types import SimpleNamespace
+
+    import jax
+    import jax.numpy as jnp
+
+    from powerkit.agents.policy import TrainedAgent
+    from powerkit.envs.spaces import ActionSpec
+    from powerkit.envs.termination import cartpole_terminated
+    from powerkit.evaluate.monitors import HoldoutMonitor, learning_curve
+    from powerkit.stages import selected_params, selected_steps
+    from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
+
+    @dataclass(frozen=True)
+    class PushMember:
+        obs_shape: tuple = (4,)
+        action: ActionSpec = None
+
+        def apply(self, params, obs, action):
+            return obs.at[0].add(params["push"] * action), jnp.ones(()), {}
+
+    members = WorldModelEnvParams({"push": jnp.array([0.5, 0.25])}, jnp.zeros((1, 4)))
+    env = WorldModelEnv(PushMember(action=ActionSpec(discrete=True, size=2)), members, cartpole_terminated, 20,
+                        None, None)
+    logged = []
+    monitor = HoldoutMonitor(env, EarlyStoppingSpec(watch="holdout_mean", patience=2, episodes=2), tmp_path,
+                             SimpleNamespace(log=lambda *row: logged.append(row)), jax.random.PRNGKey(0), seeds=2)
+    history = []
+    stops = []
+    for step, actions in [(100, (0, 1)), (200, (1, 0)), (300, (1, 1)), (400, (0, 1))]:
+        summary = {"env_steps": step}
+        stops.append(monitor(summary, jnp.array(actions, jnp.int32), PushPolicy()))
+        history.append(summary)
+    assert stops == [False, False, False, True]  # seed 0 is done at 300, seed 1 only at 400
+    result = monitor.result()
+    assert result["selected_steps"] == [100, 200] and result["seeds"] == 2
+    assert all("stopped after 2 intervals" in s["reason"] for s in result["per_seed"])
+    assert [p["mean"] for p in result["per_seed"][0]["curve"]] == [20.0, 7.5, 7.5, 20.0]
+    assert history[0]["holdout_return_mean_per_seed"] == [20.0, 7.5]
+    assert history[0]["holdout_return_mean"] == 13.75
+    assert learning_curve(history)["holdout_return_per_seed"][1] == [7.5, 20.0]
+    assert logged[0][2]["return_mean_per_seed"] == [20.0, 7.5]
+
+    trained = TrainedAgent(PushPolicy(), jnp.array([1, 1], jnp.int32), [{"env_steps": 400}], seeds=2)
+    steps = selected_steps(result, trained)
+    assert steps == [100, 200]
+    np.testing.assert_array_equal(selected_params(tmp_path, trained, steps), [0, 0])
+    # A holdout.json from before several seeds: selected_step alone.
+    assert selected_steps({"selected_step": 200}, trained) == [200]

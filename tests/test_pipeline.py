@@ -219,3 +219,21 @@ def test_holdout_members_select_the_checkpoint_that_is_evaluated(tiny_run, stage
     assert "last_checkpoint_return_mean" in r["eval"]
     # The main members are unchanged by adding hold-out ones.
     assert r["world_models"]["members"] == 4
+
+    # Two seeds: each selects its own checkpoint from the same hold-out members (now cached).
+    out2 = run_pipeline(
+        load_manifest(TINY, overrides=["world_model.ensemble.holdout=2", "agent.early_stopping.episodes=4",
+                                       "evaluate.seeds=2"]),
+        out=tmp_path / "holdout_seeds", show_progress=False, cache=stage_cache,
+    )
+    r2 = results(out2)
+    assert r2["cached_stages"] == ["dataset", "world_models"]
+    h2 = r2["holdout"]
+    assert h2["seeds"] == 2 and len(h2["selected_steps"]) == 2
+    for seed, chosen in enumerate(h2["per_seed"]):
+        assert chosen["selected_step"] == h2["selected_steps"][seed]
+        assert chosen["selected_step"] == max(chosen["curve"], key=lambda p: p["holdout_lcb"])["step"]
+    steps = h2["selected_steps"]
+    assert r2["eval"]["checkpoint"] == ("selected (steps " + ", ".join(map(str, steps)) + ")")
+    assert len(r2["eval"]["seed_return_means"]) == 2
+    assert len(r2["agent"]["curve"]["holdout_return_per_seed"][0]) == 2

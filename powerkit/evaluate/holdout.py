@@ -43,6 +43,9 @@ class EarlyStopping:
         value = mean - std if self.spec.watch == "holdout_lcb" else mean
         self.curve.append({"step": step, "mean": mean, "std": std, self.spec.watch: value,
                            "member_returns": [float(r) for r in member_returns]})
+        if self.stopped_early:
+            # Other seeds train on (HoldoutMonitor); this one's choice stands as when it stopped.
+            return True
         if value > self.best_value:
             self.best_value, self.best_step, self.since_best = value, step, 0
         else:

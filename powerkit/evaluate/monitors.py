@@ -47,14 +47,20 @@ class RealEnvCurve:
 
 
 class HoldoutMonitor:
-    """Hold-out members: evaluates the policy in each, checkpoints it, selects (§4.3)."""
+    """Hold-out members: evaluates the policy in each, checkpoints it, selects (§4.3).
 
-    def __init__(self, env, spec, run_dir: Path, logger: RunLogger, key: jax.Array):
+    With ``seeds > 1`` the params carry a leading seed axis: each seed is evaluated and
+    selected on its own (its own ``EarlyStopping``), one checkpoint file per chunk holds
+    every seed, and training stops only when every seed's patience has run out (the seeds
+    step chunk by chunk together, vmapped or in a loop).
+    """
+
+    def __init__(self, env, spec, run_dir: Path, logger: RunLogger, key: jax.Array, seeds: int = 1):
         from powerkit.evaluate.holdout import EarlyStopping
 
-        self.env, self.spec, self.run_dir, self.logger = env, spec, run_dir, logger
+        self.env, self.spec, self.run_dir, self.logger, self.seeds = env, spec, run_dir, logger, seeds
         self.key = jax.random.fold_in(key, 7)
-        self.stopping = EarlyStopping(spec)
+        self.stopping = [EarlyStopping(spec) for _ in range(seeds)]
         self._evaluate = None
 
     def __call__(self, summary: dict, params, policy) -> bool:
@@ -63,28 +69,46 @@ class HoldoutMonitor:
         step = summary["env_steps"]
         if self._evaluate is None:
             self._evaluate = make_holdout_evaluator(self.env, policy, self.spec.episodes)
-        returns = np.asarray(self._evaluate(params, jax.random.fold_in(self.key, step)))
+        key = jax.random.fold_in(self.key, step)
+        # Every seed on the same key: the same hold-out start states, so seeds compare.
+        per_seed = [params] if self.seeds == 1 else [jax.tree.map(lambda x, s=s: x[s], params)
+                                                     for s in range(self.seeds)]
+        returns = [np.asarray(self._evaluate(p, key)) for p in per_seed]
         save_checkpoint(self.run_dir / "checkpoints" / f"agent-{step}.msgpack", params)
-        stop = self.stopping.observe(step, returns)
-        last = self.stopping.curve[-1]
-        self.logger.log("holdout", step, {"return_mean": last["mean"], "return_std": last["std"],
-                                          "member_returns": last["member_returns"]})
-        summary["holdout_return_mean"] = last["mean"]
-        return stop
+        stops = [stopping.observe(step, r) for stopping, r in zip(self.stopping, returns)]
+        last = [stopping.curve[-1] for stopping in self.stopping]
+        means = [point["mean"] for point in last]
+        logged = {"return_mean": float(np.mean(means)), "return_std": float(np.mean([p["std"] for p in last])),
+                  "member_returns": np.mean([p["member_returns"] for p in last], 0).tolist()}
+        if self.seeds > 1:
+            logged["return_mean_per_seed"] = means
+            summary["holdout_return_mean_per_seed"] = means
+        self.logger.log("holdout", step, logged)
+        summary["holdout_return_mean"] = logged["return_mean"]
+        return all(stops)
+
+    @property
+    def selected_steps(self) -> list[int | None]:
+        return [stopping.best_step for stopping in self.stopping]
 
     def result(self) -> dict:
-        """What ``holdout.json`` holds: the selected step, why, and the curve."""
-        return {
-            "members": self.env.num_members, "watch": self.spec.watch, "patience": self.spec.patience,
-            "selected_step": self.stopping.best_step, "reason": self.stopping.reason,
-            "curve": self.stopping.curve,
-        }
+        """What ``holdout.json`` holds: the selected step, why, and the curve; with several
+        seeds ``selected_steps`` and, per seed, its own step, reason and curve."""
+        out = {"members": self.env.num_members, "watch": self.spec.watch, "patience": self.spec.patience,
+               "selected_steps": self.selected_steps}
+        if self.seeds == 1:
+            only = self.stopping[0]
+            return {**out, "selected_step": only.best_step, "reason": only.reason, "curve": only.curve}
+        return {**out, "seeds": self.seeds,
+                "per_seed": [{"selected_step": s.best_step, "reason": s.reason, "curve": s.curve}
+                             for s in self.stopping]}
 
 
 def learning_curve(history: list[dict]) -> dict[str, list]:
     """Per-chunk env steps, in-model return (training episodes) and real-env return."""
     keys = {"env_steps": "env_steps", "updates": "updates", "in_model_return": "episode_return_mean",
             "real_return": "real_return_mean",
-            "holdout_return": "holdout_return_mean", "in_model_return_per_seed": "episode_return_mean_per_seed",
+            "holdout_return": "holdout_return_mean", "holdout_return_per_seed": "holdout_return_mean_per_seed",
+            "in_model_return_per_seed": "episode_return_mean_per_seed",
             "real_return_per_seed": "real_return_mean_per_seed"}
     return {out: [h.get(k) for h in history] for out, k in keys.items() if any(k in h for h in history)}
