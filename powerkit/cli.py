@@ -96,7 +96,13 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 
     from powerkit.manifest import check_manifest
 
-    checks = [check_manifest(path, args.overrides or ()) for path in args.manifests]
+    # KEY=VALUE positionals are overrides, as for `run`, so a run's command line validates as written.
+    manifests, positional = _split_targets(args.targets)
+    if not manifests:
+        print("error: give at least one MANIFEST", file=sys.stderr)
+        return 2
+    overrides = [*positional, *(args.overrides or ())]
+    checks = [check_manifest(path, overrides) for path in manifests]
 
     def failed(check) -> bool:
         return bool(check.errors or (args.strict and check.warnings))
@@ -119,7 +125,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         print(f"powerkit validate: {len(checks)} manifest(s), {errors} error(s), {warnings} warning(s)"
               + (" (--strict: warnings fail)" if args.strict and warnings else ""))
     else:
-        for path, check in zip(args.manifests, checks):
+        for path, check in zip(manifests, checks):
             if failed(check):
                 _print_problems(path, check.problems)
                 continue
@@ -220,10 +226,11 @@ def _parser() -> argparse.ArgumentParser:
         "importing JAX. Each problem names FILE:LINE:COLUMN of its YAML node, or the override "
         "that set it. Exit 0 if all are valid, 2 if any is not (warnings count with --strict).",
     )
-    validate.add_argument("manifests", nargs="+", metavar="MANIFEST")
+    validate.add_argument("targets", nargs="+", metavar="MANIFEST|KEY=VALUE",
+                          help="manifests, and overrides applied to each, as `run` takes them")
     validate.add_argument(
         "--set", dest="overrides", action="append", metavar="KEY=VALUE",
-        help="an override applied to every manifest (repeatable)",
+        help="an override applied to every manifest (repeatable; the same as a KEY=VALUE positional)",
     )
     validate.add_argument(
         "--format", choices=("text", "json", "github"), default="text",
@@ -261,7 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, extra = parser.parse_known_args(argv)
     # argparse stops filling a nargs="*" positional at the first option, so overrides
     # written after `--out DIR` arrive here; they are still overrides.
-    if extra and args.command == "run" and not any(a.startswith("-") for a in extra):
+    if extra and args.command in ("run", "validate") and not any(a.startswith("-") for a in extra):
         args.targets = [*args.targets, *extra]
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")

@@ -67,6 +67,18 @@ def test_validate_applies_set_overrides(good, capsys):
         f"{good}: agent.params.lr: Input should be greater than 0 (got -1) (override agent.params.lr=-1)")
 
 
+def test_validate_takes_key_value_positionals_as_run_does(good, capsys):
+    # A run's command line validates as written: KEY=VALUE is an override, not a missing file.
+    assert main(["validate", good, "agent.params.lr=0.001", "seed=2"]) == 0
+    assert main(["validate", good, "--format", "text", "agent.params.lr=-1"]) == 2
+    err = capsys.readouterr().err
+    assert "no such manifest file" not in err
+    assert err.splitlines()[-1] == (
+        f"{good}: agent.params.lr: Input should be greater than 0 (got -1) (override agent.params.lr=-1)")
+    assert main(["validate", "seed=2"]) == 2
+    assert "give at least one MANIFEST" in capsys.readouterr().err
+
+
 def test_validate_missing_file(tmp_path, capsys):
     path = str(tmp_path / "nope.yaml")
     assert main(["validate", path]) == 2
