@@ -189,10 +189,11 @@ def test_only_keeps_the_named_cells_and_refuses_an_unknown_one(tmp_path, capsys)
     assert "--only 'sampler=dr,ratio=7': no such cell" in err and all(c in err for c in CELLS)
 
 
-def test_seeds_with_holdout_early_stopping_is_refused():
-    with pytest.raises(ManifestError) as e:
-        load_sweep(SWEEP, ["world_model.ensemble.holdout=2"])
-    assert any(p.startswith("evaluate.seeds: hold-out early stopping") for p in e.value.problems)
+def test_seeds_with_holdout_early_stopping_are_accepted():
+    # Each seed selects its own checkpoint (tests/test_pipeline.py runs it); validate once refused it.
+    cells = load_sweep(SWEEP, ["world_model.ensemble.holdout=2", "evaluate.seeds=2"])
+    assert cells and all(c.resolved.manifest.world_model.ensemble.holdout == 2
+                         and c.resolved.manifest.evaluate.seeds == 2 for c in cells)
 
 
 @pytest.fixture(scope="module")
