@@ -35,7 +35,11 @@
 # where latent members with DR (sampler.plugin=dr) give +60.9 [-223.0, 346.3] at +0.25 m/s:
 # three seeds do not tell the samplers apart from the draw of data and members. The best on the
 # EPYC's data: those latent members with world_model.params.reward_input=next_latent and DR,
-# six seeds +190.4 [-110.7, 552.7] at +0.43 m/s (2026-12-24, seventeenth sitting).
+# six seeds +190.4 [-110.7, 552.7] at +0.43 m/s (2026-12-24, seventeenth sitting); with
+# world_model.ensemble.holdout=2 (each seed's checkpoint chosen in two hold-out members) the
+# same six agents give +427.1 [111.1, 1633.5], five above standing still, and the manifest's
+# three seeds +1041.3 [-129.9, 2759.6]; on seed=1's draw that head's DR agents give -260.9 and
+# this default -24.4 (eighteenth sitting; hold-out selection there not yet measured).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
