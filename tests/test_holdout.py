@@ -94,22 +94,15 @@ class PushPolicy:
         return jnp.full(obs.shape[0], params, jnp.int32), carry
 
 
-def test_holdout_monitor_selects_the_checkpoint_the_members_agree_is_best(tmp_path):
-    """HoldoutMonitor picks the checkpoint with the best lcb, stops by patience, saves what it evaluated."""
-    # Two hold-out members in which pushing moves the cart 0.5 or 0.25 per step (over 2.4 after 5 or 10
-    # steps), staying keeps it up to the 20-step limit. Checkpoints alternate push, stay, push, push: the
-    # monitor's lcb (mean - population std) picks the "stay" one, patience 2 stops after the second push
-    # after it, and the selected step's saved params are the ones it was evaluated with.
+def push_members_env():
+    """Two hold-out members in which pushing (action 1) moves the cart 0.5 or 0.25 per step
+    (over 2.4 after 5 or 10 steps) and staying keeps it up to the 20-step limit."""
     from dataclasses import dataclass
-    from types import SimpleNamespace
 
-    import jax
     import jax.numpy as jnp
 
     from powerkit.envs.spaces import ActionSpec
     from powerkit.envs.termination import cartpole_terminated
-    from powerkit.evaluate.monitors import HoldoutMonitor
-    from powerkit.rundir import load_checkpoint
     from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
 
     @dataclass(frozen=True)
@@ -121,8 +114,24 @@ def test_holdout_monitor_selects_the_checkpoint_the_members_agree_is_best(tmp_pa
             return obs.at[0].add(params["push"] * action), jnp.ones(()), {}
 
     members = WorldModelEnvParams({"push": jnp.array([0.5, 0.25])}, jnp.zeros((1, 4)))
-    member = PushMember(action=ActionSpec(discrete=True, size=2))
-    env = WorldModelEnv(member, members, cartpole_terminated, 20, None, None)
+    return WorldModelEnv(PushMember(action=ActionSpec(discrete=True, size=2)), members, cartpole_terminated, 20,
+                         None, None)
+
+
+def test_holdout_monitor_selects_the_checkpoint_the_members_agree_is_best(tmp_path):
+    """HoldoutMonitor picks the checkpoint with the best lcb, stops by patience, saves what it evaluated."""
+    # In push_members_env's two members checkpoints alternate push, stay, push, push: the
+    # monitor's lcb (mean - population std) picks the "stay" one, patience 2 stops after the second push
+    # after it, and the selected step's saved params are the ones it was evaluated with.
+    from types import SimpleNamespace
+
+    import jax
+    import jax.numpy as jnp
+
+    from powerkit.evaluate.monitors import HoldoutMonitor
+    from powerkit.rundir import load_checkpoint
+
+    env = push_members_env()
     logged = []
     monitor = HoldoutMonitor(env, EarlyStoppingSpec(watch="holdout_lcb", patience=2, episodes=2), tmp_path,
                              SimpleNamespace(log=lambda *row: logged.append(row)), jax.random.PRNGKey(0))
@@ -146,30 +155,16 @@ def test_holdout_monitor_selects_each_seeds_own_checkpoint_and_stops_when_all_ar
     seed 1's patience runs out too (step 400), and seed 0's choice stands though it stays at
     400 again. One checkpoint per step holds both seeds, and the evaluate stage's
     ``selected_params`` stacks seed 0 from step 100 with seed 1 from step 200."""
-    from dataclasses import dataclass
     from types import SimpleNamespace
 
     import jax
     import jax.numpy as jnp
 
     from powerkit.agents.policy import TrainedAgent
-    from powerkit.envs.spaces import ActionSpec
-    from powerkit.envs.termination import cartpole_terminated
     from powerkit.evaluate.monitors import HoldoutMonitor, learning_curve
     from powerkit.stages import selected_params, selected_steps
-    from powerkit.worldmodels.env import WorldModelEnv, WorldModelEnvParams
 
-    @dataclass(frozen=True)
-    class PushMember:
-        obs_shape: tuple = (4,)
-        action: ActionSpec = None
-
-        def apply(self, params, obs, action):
-            return obs.at[0].add(params["push"] * action), jnp.ones(()), {}
-
-    members = WorldModelEnvParams({"push": jnp.array([0.5, 0.25])}, jnp.zeros((1, 4)))
-    env = WorldModelEnv(PushMember(action=ActionSpec(discrete=True, size=2)), members, cartpole_terminated, 20,
-                        None, None)
+    env = push_members_env()
     logged = []
     monitor = HoldoutMonitor(env, EarlyStoppingSpec(watch="holdout_mean", patience=2, episodes=2), tmp_path,
                              SimpleNamespace(log=lambda *row: logged.append(row)), jax.random.PRNGKey(0), seeds=2)
