@@ -39,7 +39,8 @@
 # world_model.ensemble.holdout=2 (each seed's checkpoint chosen in two hold-out members) the
 # same six agents give +427.1 [111.1, 1633.5], five above standing still, and the manifest's
 # three seeds +1041.3 [-129.9, 2759.6]; on seed=1's draw that head's DR agents give -260.9 and
-# this default -24.4 (eighteenth sitting; hold-out selection there not yet measured).
+# this default -24.4 (eighteenth sitting); hold-out selection does not rescue that draw: -269.8,
+# the hold-out members fooled as the training members are (nineteenth sitting).
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
