@@ -375,9 +375,11 @@ class EvaluateStage(Stage):
                                         f"selected (steps {', '.join(map(str, steps))})")
             last = evaluate(trained)
             evaluation["last_checkpoint_return_mean"] = last["return_mean"]
-            # An evaluate plugin need not report sampled actions (only return_mean is required).
-            if "return_mean_sampled" in last:
-                evaluation["last_checkpoint_return_mean_sampled"] = last["return_mean_sampled"]
+            # Per seed and aggregated too, so that selection and the last checkpoint compare with CIs.
+            # An evaluate plugin need not report these (only return_mean is required).
+            for key in ("return_mean_sampled", "seed_return_means", "aggregate", "seed_forward_velocity_means"):
+                if key in last:
+                    evaluation[f"last_checkpoint_{key}"] = last[key]
             evaluation["last_checkpoint_step"] = trained.env_steps
         episodes = self.m.evaluate.imagined_episodes
         if episodes and "world_models" in art and "dataset" in art:

@@ -217,6 +217,9 @@ def test_holdout_members_select_the_checkpoint_that_is_evaluated(tiny_run, stage
     assert (out / "checkpoints" / f"agent-{h['selected_step']}.msgpack").exists()
     assert r["eval"]["checkpoint"] == f"selected (step {h['selected_step']})"
     assert "last_checkpoint_return_mean" in r["eval"]
+    last_means = r["eval"]["last_checkpoint_seed_return_means"]
+    assert len(last_means) == 1 and abs(np.mean(last_means) - r["eval"]["last_checkpoint_return_mean"]) < 1e-3
+    assert "iqm" in r["eval"]["last_checkpoint_aggregate"]
     # The main members are unchanged by adding hold-out ones.
     assert r["world_models"]["members"] == 4
 
