@@ -52,6 +52,9 @@
 # (0.63x / 0.68x); at 10 seeds the 100-step IQM is 639.9 [-52.1, 1,210.5] (0.58x: a third of
 # the agents fail, the rest match the online PPO): the best yet, short of 0.8x. Stages: dataset 1,511 s, world models 1,178 s
 # (all five at the 100k cap, still improving), agent 455 s, evaluate 133 s.
+# On a 2-core AMD EPYC (2026-12-24, another draw): the 10-seed 100-step cell 1,068.9 [654.3,
+# 1,367.6], 1.01x an online PPO of 1,036.9 (one of its 3 seeds stalled; 0.76x its two running
+# seeds); two hold-out members choosing each seed's checkpoint lower it to 0.84x.
 name: halfcheetah
 seed: 0
 
