@@ -53,8 +53,9 @@
 # the agents fail, the rest match the online PPO): the best yet, short of 0.8x. Stages: dataset 1,511 s, world models 1,178 s
 # (all five at the 100k cap, still improving), agent 455 s, evaluate 133 s.
 # On a 2-core AMD EPYC (2026-12-24, another draw): the 10-seed 100-step cell 1,068.9 [654.3,
-# 1,367.6], 1.01x an online PPO of 1,036.9 (one of its 3 seeds stalled; 0.76x its two running
-# seeds); two hold-out members choosing each seed's checkpoint lower it to 0.84x.
+# 1,367.6], 1.01x an online PPO of 1,036.9 (one of its 3 seeds stalled) and 0.78x the online
+# PPO at 10 seeds (1,466.3 [1,074.4, 1,570.3], 2026-12-25): the closest yet, short of 0.8x; two
+# hold-out members choosing each seed's checkpoint lower it to 0.65x.
 name: halfcheetah
 seed: 0
 
