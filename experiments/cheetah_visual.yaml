@@ -40,7 +40,10 @@
 # same six agents give +427.1 [111.1, 1633.5], five above standing still, and the manifest's
 # three seeds +1041.3 [-129.9, 2759.6]; on seed=1's draw that head's DR agents give -260.9 and
 # this default -24.4 (eighteenth sitting); hold-out selection does not rescue that draw: -269.8,
-# the hold-out members fooled as the training members are (nineteenth sitting).
+# the hold-out members fooled as the training members are (nineteenth sitting). On behaviour data
+# from experiments/halfcheetah.yaml's PPO settings (best checkpoint +1,204.8, 2026-12-25) that
+# setting's members have the lowest losses measured (val pixel MSE 3.4-3.5e-3) and its agents
+# stand still in a folded pose: -437.7 [-489.9, -333.6]. This default keeps the slow data.
 # Table 6's sizes, and the paper's agent budget, are experiments/gpu/cheetah_visual.yaml.
 name: cheetah-visual
 seed: 0
