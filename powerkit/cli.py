@@ -64,7 +64,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             raise
         print(f"error: cannot run pipelines here (no module {e.name})", file=sys.stderr)
         return 1
-    outcome = execute(plan, cache=None if args.no_cache else Path(args.cache))
+    outcome = execute(plan, cache=None if args.no_cache else Path(args.cache), rerun=args.rerun)
     if args.report and outcome.finished:
         from powerkit.report import write_report
 
@@ -218,6 +218,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="stage cache: datasets and ensembles reused across runs with identical inputs "
                           "(default: runs/.cache)")
     run.add_argument("--no-cache", action="store_true", help="recompute every stage")
+    run.add_argument("--rerun", metavar="STAGE",
+                     help="compute this stage of finished or resumed runs again, and every stage after it "
+                          "(dataset, world_models, agent or evaluate), e.g. `--rerun evaluate` after an "
+                          "upgrade; the earlier results.json is kept as results.previous.json")
     run.set_defaults(func=_cmd_run)
 
     validate = sub.add_parser(

@@ -2,8 +2,8 @@
 
 Each finished stage leaves its output in the run directory (dataset.npz, ensemble and
 agent checkpoints) and is recorded in ``stages.json``; running the same manifest again
-with ``--out`` on that directory resumes after the last finished stage. The stages
-themselves are in ``stages.py``.
+with ``--out`` on that directory resumes after the last finished stage; ``rerun`` names a
+stage to compute again, with every stage after it. The stages themselves are in ``stages.py``.
 """
 
 from __future__ import annotations
@@ -77,6 +77,11 @@ class StageRecord:
     def seconds(self, stage: str) -> float:
         return self.data[stage]["seconds"]
 
+    def forget(self, names: list[str]) -> None:
+        for name in names:
+            self.data.pop(name, None)
+        write_json(self.path, self.data)
+
 
 def run_pipeline(
     resolved: ResolvedManifest,
@@ -84,12 +89,16 @@ def run_pipeline(
     show_progress: bool = True,
     cache: Path | None = DEFAULT_CACHE,
     sweep: dict[str, Any] | None = None,
+    rerun: str | None = None,
 ) -> Path:
     """Run the stages ``resolved``'s agent needs and return the run directory.
 
     ``cache`` is the stage cache's folder (None disables it): a dataset or ensemble made
     from identical inputs by an earlier run is reused instead of recomputed. ``sweep``: the
     sweep cell's values (override key -> value), recorded in ``results.json`` for reports.
+    ``rerun``: a stage of this run to compute again (neither loaded nor taken from the stage
+    cache, whose entry it replaces), and every stage after it — e.g. ``evaluate`` after an
+    upgrade that records more; the earlier ``results.json`` is kept as ``results.previous.json``.
     """
     from powerkit.xla import configure_xla, use_compilation_cache
 
@@ -107,13 +116,16 @@ def run_pipeline(
     registry = resolved.components["agent"].registry
     ctx = StageContext(env=env, key=root_key, run_dir=run_dir, logger=logger, progress=progress, registry=registry)
     stages = [stage for stage in (cls(resolved) for cls in STAGES) if stage.needed()]
+    recompute = stages_from(stages, rerun, run_dir)
+    record.forget(recompute)
     artifacts: dict[str, Any] = {}
     # What identifies the physics (library, version, backend) keys the dataset it makes.
     keys: dict[str, Any] = {"physics": env.describe()}
     with progress, contextlib.closing(logger):
         for stage in stages:
             stage_ctx = dataclasses.replace(ctx, key=jax.random.fold_in(root_key, STAGE_ORDER.index(stage.name)))
-            artifacts[stage.name] = run_stage(stage, stage_ctx, artifacts, keys, record, stage_cache)
+            artifacts[stage.name] = run_stage(stage, stage_ctx, artifacts, keys, record, stage_cache,
+                                              recompute=stage.name in recompute)
     results = assemble_results(resolved, stages, artifacts, record, sweep, physics=keys["physics"])
     write_json(run_dir / "results.json", results)
     evaluation = results["eval"]
@@ -126,16 +138,31 @@ def run_pipeline(
     return run_dir
 
 
+def stages_from(stages: list[Stage], rerun: str | None, run_dir: Path) -> list[str]:
+    """The names of ``rerun`` and the stages after it (none without ``rerun``); moves the
+    run's ``results.json`` aside, so that a rerun that fails is resumed, not taken as finished."""
+    if rerun is None:
+        return []
+    names = [stage.name for stage in stages]
+    if rerun not in names:
+        raise PowerkitError(f"--rerun {rerun}: this run has no such stage; its stages are {', '.join(names)}")
+    results = run_dir / "results.json"
+    if results.exists():
+        results.replace(run_dir / "results.previous.json")
+    return names[names.index(rerun):]
+
+
 def run_stage(stage: Stage, ctx: StageContext, artifacts: dict[str, Any], keys: dict[str, str],
-              record: StageRecord, cache: StageCache) -> Any:
+              record: StageRecord, cache: StageCache, recompute: bool = False) -> Any:
     """One stage: loaded if this run directory finished it, copied from the stage cache if
-    an earlier run made it from the same inputs, else run, saved, cached and timed."""
+    an earlier run made it from the same inputs, else run, saved, cached and timed
+    (``recompute``: run, whatever the run directory and the cache hold)."""
     key = stage.cache_key(keys)
     if key is not None:
         keys[stage.name] = key
     if stage.resumable and record.done(stage.name) and stage.saved(ctx.run_dir):
         return stage.load(ctx, artifacts)
-    if key is not None and cache.restore(stage.name, key, ctx.run_dir, stage.files):
+    if key is not None and not recompute and cache.restore(stage.name, key, ctx.run_dir, stage.files):
         record.finish(stage.name, 0.0, cached=key)
         return stage.load(ctx, artifacts)
     start = time.perf_counter()

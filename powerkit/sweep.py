@@ -97,8 +97,9 @@ class Outcome:
     failed: list[tuple[PlannedRun, str]]  # runs that raised, with their errors (the rest still ran)
 
 
-def execute(plan: RunPlan, cache: Path | None) -> Outcome:
-    """Run every planned run, one after another, in this process."""
+def execute(plan: RunPlan, cache: Path | None, rerun: str | None = None) -> Outcome:
+    """Run every planned run, one after another, in this process. ``rerun``: a stage that
+    finished runs compute again, with the stages after it (``run_pipeline``'s ``rerun``)."""
     from rich.console import Console
 
     from powerkit.pipeline import run_pipeline
@@ -109,14 +110,15 @@ def execute(plan: RunPlan, cache: Path | None) -> Outcome:
     start = time.perf_counter()
     for i, run in enumerate(plan.runs, 1):
         label = f"[{i}/{len(plan.runs)}] {run.resolved.manifest.name}" + (f" {run.cell}" if run.cell else "")
-        if _finished(run):
+        if rerun is None and _finished(run):
             console.print(f"{label}: already finished in {run.run_dir}, skipped")
             finished.append(run.run_dir)
             continue
         if len(plan.runs) > 1:
             console.rule(label)
         try:
-            finished.append(run_pipeline(run.resolved, out=run.run_dir, cache=cache, sweep=run.values))
+            finished.append(run_pipeline(run.resolved, out=run.run_dir, cache=cache, sweep=run.values,
+                                         rerun=rerun))
         except PowerkitError as e:
             if plan.single:
                 raise

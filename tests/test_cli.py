@@ -227,7 +227,7 @@ def fake_pipeline(monkeypatch, tmp_path):
     """Stands in for powerkit.pipeline (JAX work, tested elsewhere); records its calls."""
     calls = []
 
-    def run_pipeline(resolved, out=None, cache=None, sweep=None):
+    def run_pipeline(resolved, out=None, cache=None, sweep=None, rerun=None):
         calls.append((resolved, out, cache))
         if resolved.manifest.seed == 13:
             raise PowerkitError("dataset file missing.npz not found")

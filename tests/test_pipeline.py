@@ -240,3 +240,35 @@ def test_holdout_members_select_the_checkpoint_that_is_evaluated(tiny_run, stage
     assert r2["eval"]["checkpoint"] == ("selected (steps " + ", ".join(map(str, steps)) + ")")
     assert len(r2["eval"]["seed_return_means"]) == 2
     assert len(r2["agent"]["curve"]["holdout_return_per_seed"][0]) == 2
+
+
+def test_rerun_computes_a_finished_runs_stage_again_and_keeps_its_earlier_results(tiny_run, stage_cache, tmp_path,
+                                                                                 capsys):
+    """`powerkit run M --out DIR --rerun evaluate` on a finished run: the evaluation runs
+    again (the same numbers: same manifest and seed), the stages before it are loaded, and
+    the earlier results.json is kept beside the new one."""
+    import shutil
+
+    from powerkit.cli import main
+
+    run = tmp_path / "rerun"
+    shutil.copytree(tiny_run, run)
+    before = json.loads((run / "stages.json").read_text())
+    args = ["run", str(TINY), "--out", str(run), "--cache", str(stage_cache)]
+    assert main(args) == 0
+    assert "already finished" in capsys.readouterr().err  # without --rerun a finished run is skipped
+
+    assert main([*args, "--rerun", "evaluate"]) == 0
+    after = json.loads((run / "stages.json").read_text())
+    assert {k: after[k] for k in ("dataset", "world_models", "agent")} == \
+        {k: before[k] for k in ("dataset", "world_models", "agent")}  # loaded, not run again
+    assert after["evaluate"]["seconds"] != before["evaluate"]["seconds"]  # this one ran again
+    previous = json.loads((run / "results.previous.json").read_text())
+    assert previous == results(tiny_run)
+    assert results(run)["eval"] == previous["eval"]
+
+    capsys.readouterr()
+    assert main([*args, "--rerun", "sampling"]) == 1
+    err = capsys.readouterr().err
+    assert "--rerun sampling" in err and "dataset, world_models, agent, evaluate" in err
+    assert (run / "results.json").exists()  # a bad stage name moves nothing
