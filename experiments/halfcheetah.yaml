@@ -54,8 +54,10 @@
 # (all five at the 100k cap, still improving), agent 455 s, evaluate 133 s.
 # On a 2-core AMD EPYC (2026-12-24, another draw): the 10-seed 100-step cell 1,068.9 [654.3,
 # 1,367.6], 1.01x an online PPO of 1,036.9 (one of its 3 seeds stalled) and 0.78x the online
-# PPO at 10 seeds (1,466.3 [1,074.4, 1,570.3], 2026-12-25): the closest yet, short of 0.8x; two
-# hold-out members choosing each seed's checkpoint lower it to 0.65x.
+# PPO at 10 seeds (1,466.3 [1,074.4, 1,570.3], 2026-12-25); with seeds 10-19 of the same cell
+# (same dataset and members, reproduced to the digit) 888.2 [584.5, 1,129.7] over 20 seeds:
+# 0.68x. This manifest's full-length imagined episodes on those members: 398.8 [37.6, 566.1],
+# 0.41x (10 seeds). Hold-out selection: 0.71x and 0.30x. Neither reaches 0.8x.
 name: halfcheetah
 seed: 0
 
