@@ -78,9 +78,10 @@ class StageRecord:
         return self.data[stage]["seconds"]
 
     def forget(self, names: list[str]) -> None:
-        for name in names:
-            self.data.pop(name, None)
-        write_json(self.path, self.data)
+        if any(name in self.data for name in names):
+            for name in names:
+                self.data.pop(name, None)
+            write_json(self.path, self.data)
 
 
 def run_pipeline(
