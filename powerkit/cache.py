@@ -117,11 +117,13 @@ class StageCache:
                 shutil.copy2(entry / name, run_dir / name)
         return True
 
-    def store(self, stage: str, key: str, run_dir: Path, files: tuple[str, ...]) -> None:
+    def store(self, stage: str, key: str, run_dir: Path, files: tuple[str, ...], replace: bool = False) -> None:
+        """Copy ``files`` from ``run_dir`` into the entry; an entry already complete is kept
+        unless ``replace`` (a stage computed again on purpose: ``run --rerun``)."""
         if self.root is None:
             return
         entry = self._entry(stage, key)
-        if (entry / "complete").exists():
+        if (entry / "complete").exists() and not replace:
             return
         entry.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix=f".{key}."))
@@ -130,6 +132,10 @@ class StageCache:
                 if (run_dir / name).exists():
                     shutil.copy2(run_dir / name, tmp / name)
             (tmp / "complete").write_text(str(run_dir) + "\n")
+            if entry.exists():  # a directory cannot be replaced in one rename: move the old one aside
+                stale = Path(tempfile.mkdtemp(dir=entry.parent, prefix=f".{key}.stale.")) / key
+                os.replace(entry, stale)
+                shutil.rmtree(stale.parent, ignore_errors=True)
             os.replace(tmp, entry)
         except OSError:
             # Another run stored the same entry first; theirs is as good as ours.

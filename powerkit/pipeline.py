@@ -117,7 +117,10 @@ def run_pipeline(
     registry = resolved.components["agent"].registry
     ctx = StageContext(env=env, key=root_key, run_dir=run_dir, logger=logger, progress=progress, registry=registry)
     stages = [stage for stage in (cls(resolved) for cls in STAGES) if stage.needed()]
-    recompute = stages_from(stages, rerun, run_dir)
+    recompute = stages_from(stages, rerun)
+    if recompute and (run_dir / "results.json").exists():
+        # Aside first: a rerun that fails is then resumed by the next command, not skipped as finished.
+        (run_dir / "results.json").replace(run_dir / "results.previous.json")
     record.forget(recompute)
     artifacts: dict[str, Any] = {}
     # What identifies the physics (library, version, backend) keys the dataset it makes.
@@ -139,17 +142,13 @@ def run_pipeline(
     return run_dir
 
 
-def stages_from(stages: list[Stage], rerun: str | None, run_dir: Path) -> list[str]:
-    """The names of ``rerun`` and the stages after it (none without ``rerun``); moves the
-    run's ``results.json`` aside, so that a rerun that fails is resumed, not taken as finished."""
+def stages_from(stages: list[Stage], rerun: str | None) -> list[str]:
+    """The names of ``rerun`` and the stages after it (none without ``rerun``)."""
     if rerun is None:
         return []
     names = [stage.name for stage in stages]
     if rerun not in names:
         raise PowerkitError(f"--rerun {rerun}: this run has no such stage; its stages are {', '.join(names)}")
-    results = run_dir / "results.json"
-    if results.exists():
-        results.replace(run_dir / "results.previous.json")
     return names[names.index(rerun):]
 
 
@@ -170,7 +169,7 @@ def run_stage(stage: Stage, ctx: StageContext, artifacts: dict[str, Any], keys: 
     artifact = stage.run(ctx, artifacts)
     stage.save(ctx.run_dir, artifact)
     if key is not None:
-        cache.store(stage.name, key, ctx.run_dir, stage.files)
+        cache.store(stage.name, key, ctx.run_dir, stage.files, replace=recompute)
     record.finish(stage.name, time.perf_counter() - start)
     return artifact
 

@@ -68,6 +68,17 @@ def test_stage_cache_stores_and_restores_the_files_it_is_given(tmp_path):
     assert sorted(p.name for p in other.iterdir()) == ["a.bin", "b.bin"]
     assert (other / "a.bin").read_bytes() == b"A" and (other / "b.bin").read_bytes() == b"B"
     assert not cache.restore("dataset", "k2", other, ("a.bin",))  # another key: a miss
+    # A complete entry is kept by a later store, and replaced when asked (run --rerun).
+    (run / "a.bin").write_bytes(b"A2")
+    (run / "b.bin").unlink()
+    cache.store("dataset", "k1", run, ("a.bin", "b.bin"))
+    assert cache.restore("dataset", "k1", other, ("a.bin",)) and (other / "a.bin").read_bytes() == b"A"
+    cache.store("dataset", "k1", run, ("a.bin", "b.bin"), replace=True)
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    assert cache.restore("dataset", "k1", fresh, ("a.bin", "b.bin"))
+    assert sorted(p.name for p in fresh.iterdir()) == ["a.bin"] and (fresh / "a.bin").read_bytes() == b"A2"
+    assert sorted(p.name for p in (tmp_path / "cache" / "dataset").iterdir()) == ["k1"]  # nothing stale left
     # No cache root: storing is a no-op and restoring always misses.
     StageCache(None).store("dataset", "k1", run, ("a.bin",))
     assert not StageCache(None).restore("dataset", "k1", other, ("a.bin",))
