@@ -25,6 +25,7 @@ from powerkit.agents.ppo.train import (
     train_ppo,
 )
 from powerkit.envs.spaces import ActionSpec, ObsScale
+from powerkit.errors import PowerkitError
 
 # ---------------------------------------------------------------------------------------
 # GAE and returns-to-go, against a plain numpy reading of their definitions
@@ -507,3 +508,96 @@ def test_gru_scan_backward_equals_autodiff_and_vmaps():
     for s in range(2):
         np.testing.assert_allclose(vmapped[s], loss(gru_scan_reference)(x_gates, h0, seeds[s], b_hn)[1][2],
                                    rtol=1e-5, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------
+# Behaviour regularisation: the dataset's actions, on windows of its episodes
+
+
+def alternating_dataset(episodes: int, length: int, action_at_a: float, reward=None):
+    """Episodes A, B, A, B, … (``alternating_obs``'s states) whose actions are
+    ``+action_at_a`` in A and ``−action_at_a`` in B (one sign per episode when it is an
+    array), with a per-step ``reward`` per episode (default 0): the frames chained as a
+    curated dataset's are, so windows of rows follow each episode."""
+    from powerkit.data.transitions import Transitions
+
+    steps = np.arange(length + 1)
+    frames = np.concatenate([np.eye(2, dtype=np.float32)[steps % 2]] * episodes)
+    first = np.arange(episodes) * (length + 1)
+    obs_index = (first[:, None] + np.arange(length)).ravel()
+    in_a = (obs_index - np.repeat(first, length)) % 2 == 0
+    at_a = np.repeat(np.broadcast_to(action_at_a, episodes), length)
+    return Transitions(
+        frames=frames, obs_index=obs_index, next_index=obs_index + 1,
+        action=np.where(in_a, at_a, -at_a).astype(np.float32)[:, None],
+        reward=np.repeat(np.zeros(episodes) if reward is None else reward, length).astype(np.float32),
+        terminated=np.zeros(len(obs_index), bool),
+        timeout=np.tile(np.arange(length) == length - 1, episodes),
+        episode_id=np.repeat(np.arange(episodes), length), start_index=first)
+
+
+def test_behaviour_term_pulls_the_recurrent_policy_to_the_datas_actions_state_by_state():
+    """Guards ``bc_coef``: the env pays −a² (PPO alone keeps the Gaussian's mean near 0);
+    the dataset acts +0.6 in A and −0.6 in B. With a strong behaviour term the GRU policy,
+    run from a reset over A, B, A, B, moves its means to the data's sign in each state and
+    the logged negative log-likelihood falls; without it the means stay near 0."""
+    from powerkit.worldmodels.train import DeviceRows
+
+    env = TimeLimitEnv(8, 8, alternating_obs, lambda t, a: -(a[:, 0] ** 2), CONTINUOUS, 2)
+    data = DeviceRows.of(alternating_dataset(6, 10, 0.6), horizon=16)
+    obs = alternating_obs(jnp.arange(8))[:, None]  # [T, 1, 2]
+    means, nll = {}, {}
+    for coef in (3.0, 0.0):
+        cfg = RecurrentPPOParams(num_envs=8, num_steps=16, num_minibatches=2, update_epochs=4, hidden_size=16,
+                                 lr=3e-3, anneal_lr=False, ent_coef=0.0, bc_coef=coef, total_timesteps=8 * 16 * 12,
+                                 log_chunks=4)
+        network = build_network(cfg, env)
+        trained = train_ppo(cfg, env, jax.random.PRNGKey(0), network=network, behaviour=data if coef else None)
+        pi = network.apply(trained.params, network.initial_hidden(1), (obs, jnp.zeros((8, 1), bool).at[0].set(True)))[1]
+        means[coef] = np.asarray(pi.mean())[:, 0, 0]
+        nll[coef] = [h.get("loss/behaviour_nll") for h in trained.history]
+    # Measured (seed 0): means +0.56..0.65 in A, −0.48..−0.50 in B with the term, 0.03..0.06
+    # without; its NLL 1.03 -> 0.68 over the four chunks.
+    assert (means[3.0][0::2] > 0.3).all() and (means[3.0][1::2] < -0.3).all(), means
+    assert np.abs(means[0.0]).max() < 0.2, means
+    assert nll[0.0][-1] is None and nll[3.0][-1] < nll[3.0][0] - 0.2, nll
+
+
+def test_behaviour_term_needs_a_dataset():
+    """Guards the two ways to ask for it without data: the online PPO's params refuse the
+    key, and ``train_ppo`` without ``behaviour`` names the stage."""
+    from pydantic import ValidationError
+
+    from powerkit.agents.ppo.params import OnlinePPOParams
+
+    with pytest.raises(ValidationError, match="online PPO has no dataset"):
+        OnlinePPOParams(bc_coef=0.1)
+    env = TimeLimitEnv(8, 8, constant_obs, lambda t, a: -(a[:, 0] ** 2), CONTINUOUS, 1)
+    cfg = RecurrentPPOParams(num_envs=8, num_steps=8, hidden_size=8, bc_coef=0.1, total_timesteps=64)
+    with pytest.raises(PowerkitError, match="agent: agent.params.bc_coef .* no dataset"):
+        train_ppo(cfg, env, jax.random.PRNGKey(0), network=build_network(cfg, env))
+
+
+def test_the_agent_imitates_only_the_best_episodes_with_bc_episodes():
+    """Guards ``bc_episodes`` through the agent: half the dataset's episodes act +0.6 in A
+    and pay 1 a step, half act the opposite and pay 0; imitating the best half, the policy
+    takes the paying episodes' signs (all episodes together would average to 0)."""
+    from types import SimpleNamespace
+
+    from powerkit.agents.base import AgentInputs
+    from powerkit.agents.ppo.agent import PPOAgent
+
+    env = TimeLimitEnv(8, 8, alternating_obs, lambda t, a: -(a[:, 0] ** 2), CONTINUOUS, 2)
+    signs = np.tile([0.6, -0.6], 4)
+    data = alternating_dataset(8, 10, signs, reward=(signs > 0).astype(float))
+    cfg = RecurrentPPOParams(num_envs=8, num_steps=16, num_minibatches=2, update_epochs=4, hidden_size=16,
+                             lr=3e-3, anneal_lr=False, ent_coef=0.0, bc_coef=3.0, bc_episodes=0.5,
+                             total_timesteps=8 * 16 * 12, log_chunks=2)
+    ctx = SimpleNamespace(key=jax.random.PRNGKey(0), seeds=1, first_seed=0, vmap_seeds=False, agent_monitor=None,
+                          progress_callback=lambda stage, total: lambda i, summary, step=None: None)
+    trained = PPOAgent(cfg).train(ctx, AgentInputs(env=env, dataset=data, batch_env=lambda n: env))
+    network = build_network(cfg, env)
+    obs = alternating_obs(jnp.arange(8))[:, None]
+    pi = network.apply(trained.params, network.initial_hidden(1), (obs, jnp.zeros((8, 1), bool).at[0].set(True)))[1]
+    means = np.asarray(pi.mean())[:, 0, 0]
+    assert (means[0::2] > 0.3).all() and (means[1::2] < -0.3).all(), means

@@ -184,6 +184,25 @@ def test_subsample_is_a_fixed_transition_level_part_that_keeps_start_states():
     assert data.subsample(100, seed=0) is data
 
 
+def test_best_episodes_keeps_the_whole_episodes_with_the_highest_returns():
+    """Guards ``best_episodes`` (what ``agent.params.bc_episodes`` imitates): whole episodes,
+    ranked by the sum of their rewards, not by their length or their ids; at least one."""
+    rng = np.random.default_rng(0)
+    lengths = [5, 3, 8, 2, 6]  # episode 2 is the longest and not the best
+    per_step = [1.0, 4.0, 0.5, 3.0, 2.0]  # returns 5, 12, 4, 6, 12
+    episode_id = np.repeat(np.arange(5), lengths)
+    n = len(episode_id)
+    data = Transitions.from_arrays(
+        obs=rng.normal(size=(n, 2)).astype(np.float32), action=np.zeros(n, np.int32),
+        reward=np.repeat(per_step, lengths).astype(np.float32), next_obs=rng.normal(size=(n, 2)).astype(np.float32),
+        terminated=np.zeros(n, bool), start_obs=np.zeros((1, 2), np.float32), episode_id=episode_id)
+    best = data.best_episodes(0.4)
+    assert sorted(set(best.episode_id.tolist())) == [1, 4]
+    assert len(best) == 3 + 6 and best.frames is data.frames  # whole episodes, over the same frames
+    assert set(data.best_episodes(0.01).episode_id.tolist()) <= {1, 4} and len(data.best_episodes(0.01)) > 0
+    assert len(data.best_episodes(1.0)) == n
+
+
 def test_subsample_split_leaves_out_exactly_the_rows_it_did_not_keep():
     data = small(n=200)
     kept, left = data.subsample_split(5, seed=0)

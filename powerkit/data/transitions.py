@@ -201,6 +201,16 @@ class Transitions:
             **({"source": source} if source is not None else {}),
         )
 
+    def best_episodes(self, fraction: float) -> "Transitions":
+        """The rows of the ``fraction`` of episodes (at least one) with the highest returns,
+        a return being the sum of an episode's rows' rewards (of the rows present, in a split)."""
+        ids, inverse = np.unique(self.episode_id, return_inverse=True)
+        returns = np.bincount(inverse, weights=self.reward.astype(np.float64), minlength=len(ids))
+        keep = max(1, int(round(fraction * len(ids))))
+        best = np.zeros(len(ids), bool)
+        best[np.argsort(-returns, kind="stable")[:keep]] = True
+        return self.rows(np.flatnonzero(best[inverse]))
+
     def subsample(self, percent: float, seed: int) -> "Transitions":
         """``percent`` % of the rows, chosen at transition level by a fixed seed.
 

@@ -28,8 +28,15 @@ class PPOAgent(ActorCriticAgent):
             progress(i, summary, step=summary["env_steps"])
             return stop
 
+        behaviour = None
+        if getattr(self.params, "bc_coef", 0.0):
+            from powerkit.worldmodels.train import DeviceRows
+
+            data = inputs.dataset if self.params.bc_episodes == 1 else inputs.dataset.best_episodes(
+                self.params.bc_episodes)
+            behaviour = DeviceRows.of(data, horizon=self.params.num_steps)
         return train_ppo(self.params, env, ctx.key, network=network, seeds=ctx.seeds, first_seed=ctx.first_seed,
-                         vmap_seeds=ctx.vmap_seeds, on_chunk=on_chunk)
+                         vmap_seeds=ctx.vmap_seeds, on_chunk=on_chunk, behaviour=behaviour)
 
 
 def make_ppo_agent(params: PPOParams, registry=None) -> PPOAgent:

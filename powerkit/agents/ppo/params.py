@@ -73,6 +73,24 @@ class RecurrentPPOParams(PPOParams):
         "gradient is most of a pixel agent's cost there (docs/performance.md).")
     torso_dense: int = Field(512, ge=1, description="On frames: the width of the layer after the conv torso "
                              "(ARLBench's 512).")
+    bc_coef: float = Field(
+        0.0, ge=0, description="Behaviour regularisation: the PPO loss adds this times the policy's negative "
+        "log-likelihood of the dataset's actions, on windows of `num_steps` consecutive dataset rows (as many "
+        "per minibatch as the minibatch has envs; the GRU starts each window from zeros). Keeps the agent "
+        "near what the data shows, where the world models are right. 0: plain PPO.",
+    )
+    bc_episodes: float = Field(
+        1.0, gt=0, le=1, description="With bc_coef: the fraction of the dataset's episodes, those with the "
+        "highest returns, whose actions the behaviour term imitates (1: all of them, the average of every "
+        "behaviour policy; 0.1: the best tenth, in a curated dataset the best checkpoints' episodes).",
+    )
+
+    @model_validator(mode="after")
+    def _bc_episodes_needs_bc_coef(self):
+        if "bc_episodes" in self.model_fields_set and not self.bc_coef:
+            raise ValueError("bc_episodes chooses what the behaviour term imitates, but bc_coef is 0: set "
+                             "bc_coef too, or remove bc_episodes")
+        return self
 
 
 class CurationPPOParams(PPOParams):
@@ -100,3 +118,10 @@ class OnlinePPOParams(RecurrentPPOParams):
     """The GRU PPO trained online in the real env: the paper's online baseline."""
 
     total_timesteps: int = Field(1_000_000, ge=1, description="Env steps in the real env over the whole run.")
+
+    @model_validator(mode="after")
+    def _no_behaviour_data(self):
+        if self.bc_coef:
+            raise ValueError("bc_coef regularises towards a dataset's actions; the online PPO has no dataset "
+                             "(it requires only the real env): remove it")
+        return self

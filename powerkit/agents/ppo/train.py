@@ -23,6 +23,7 @@ from powerkit.agents.ppo.batch_env import BatchEnv, RolloutSummary
 from powerkit.agents.ppo.params import PPOParams
 from powerkit.agents.seeds import seed_keys, seed_programs
 from powerkit.errors import PowerkitError
+from powerkit.worldmodels.windows import window_rows
 
 
 class Transition(NamedTuple):
@@ -127,12 +128,28 @@ def plan_ppo(cfg: PPOParams) -> PPOPlan:
     return PPOPlan(steps_per_update, updates_per_chunk, num_chunks)
 
 
+def behaviour_nll(network, params, behaviour, idx):
+    """The policy's mean negative log-likelihood of the dataset's actions on the windows of
+    ``num_steps`` chained rows starting at rows ``idx`` [B] of ``behaviour`` (a ``DeviceRows``
+    with that horizon), the GRU starting each window from zeros; steps past an episode's end
+    are masked out."""
+    rows, mask = window_rows(behaviour.succ, idx, behaviour.horizon, jnp)  # [B, T]
+    rows, mask = rows.T, mask.T  # time first, as the network takes it
+    obs = behaviour.observe(behaviour.obs_index[rows])
+    resets = jnp.zeros(rows.shape, bool).at[0].set(True)
+    _, pi, _ = network.apply(params, network.initial_hidden(idx.shape[0]), (obs, resets))
+    return -(pi.log_prob(behaviour.action[rows]) * mask).sum() / mask.sum()
+
+
 def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable]:
-    """Returns pure ``init(key, env_params) -> PPOState`` and ``update(state, env_params) ->
-    (state, metrics)``. ``env_params`` (the world models' weights; None for a real env) is
-    an argument, not part of the state, so vmapping over seeds never copies it."""
+    """Returns pure ``init(key, env_params, behaviour) -> PPOState`` and ``update(state,
+    env_params, behaviour) -> (state, metrics)``. ``env_params`` (the world models' weights;
+    None for a real env) is an argument, not part of the state, so vmapping over seeds never
+    copies it; so is ``behaviour``, the dataset's rows as a ``DeviceRows`` with horizon
+    ``num_steps`` when ``cfg.bc_coef`` regularises towards them (else None)."""
     plan = plan_ppo(cfg)
     n_envs, n_mb = cfg.num_envs, cfg.num_minibatches
+    bc_coef = getattr(cfg, "bc_coef", 0.0)  # only the world-model agent's params have it
     total_opt_steps = plan.num_updates * cfg.update_epochs * n_mb
 
     def lr_schedule(count):
@@ -144,7 +161,7 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         optax.adam(learning_rate=lr_schedule if cfg.anneal_lr else cfg.lr, eps=1e-5),
     )
 
-    def init(key, env_params):
+    def init(key, env_params, behaviour=None):
         k_net, k_env, k_run = jax.random.split(key, 3)
         hidden = network.initial_hidden(n_envs)
         dummy = (jnp.zeros((1, n_envs, *env.obs_shape)), jnp.zeros((1, n_envs), bool))
@@ -187,7 +204,7 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         return gae_advantages(traj.reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda, continues,
                               traj.final_value)
 
-    def loss_fn(params, init_hidden, traj: Transition, advantages, targets):
+    def loss_fn(params, init_hidden, traj: Transition, advantages, targets, behaviour, bc_rows):
         _, pi, value = network.apply(params, init_hidden, (traj.obs, traj.reset))
         log_prob = pi.log_prob(traj.action)
         value_clipped = traj.value + (value - traj.value).clip(-cfg.clip_eps, cfg.clip_eps)
@@ -198,11 +215,13 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
         entropy = pi.entropy().mean()
         total = actor_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
         approx_kl = ((ratio - 1) - jnp.log(ratio)).mean()
-        return total, (value_loss, actor_loss, entropy, approx_kl)
+        bc_loss = behaviour_nll(network, params, behaviour, bc_rows) if bc_coef else jnp.zeros(())
+        total = total + bc_coef * bc_loss
+        return total, (value_loss, actor_loss, entropy, approx_kl, bc_loss)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
-    def update(state: PPOState, env_params):
+    def update(state: PPOState, env_params, behaviour=None):
         init_hidden = state.hidden
         carry = (state.params, state.env_state, state.obs, state.done, state.hidden, state.episode_return, state.key)
         carry, (traj, finished, cut) = jax.lax.scan(functools.partial(rollout_step, env_params), carry, None,
@@ -216,6 +235,13 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
             params, opt_state, key = carry
             key, k_perm = jax.random.split(key)
             perm = jax.random.permutation(k_perm, n_envs)
+            # Windows of dataset rows for the behaviour term, as many per minibatch as it has
+            # envs (their own key only when used: plain PPO's random stream is unchanged).
+            if bc_coef:
+                key, k_bc = jax.random.split(key)
+                bc_rows = jax.random.randint(k_bc, (n_mb, n_envs // n_mb), 0, behaviour.size)
+            else:
+                bc_rows = jnp.zeros((n_mb, 1), jnp.int32)
 
             def split(x):  # [T, N, ...] -> [n_mb, T, N/n_mb, ...] along the env axis
                 x = jnp.take(x, perm, axis=1)
@@ -224,12 +250,13 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
 
             mbs = (
                 jnp.take(init_hidden, perm, axis=0).reshape(n_mb, n_envs // n_mb, init_hidden.shape[-1]),
-                jax.tree.map(split, traj), split(advantages), split(targets),
+                jax.tree.map(split, traj), split(advantages), split(targets), bc_rows,
             )
 
             def minibatch(carry, mb):
                 params, opt_state = carry
-                (loss, aux), grads = grad_fn(params, *mb)
+                *mb, rows = mb
+                (loss, aux), grads = grad_fn(params, *mb, behaviour, rows)
                 updates, opt_state = tx.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), (loss, *aux)
 
@@ -260,6 +287,7 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
             "loss/total": losses[0].mean(), "loss/value": losses[1].mean(),
             "loss/actor": losses[2].mean(), "loss/entropy": losses[3].mean(),
             "loss/approx_kl": losses[4].mean(),
+            **({"loss/behaviour_nll": losses[5].mean()} if bc_coef else {}),
             "episode_return_sum": finished.sum(), "episodes": n_finished,
             **level_metrics,
         }
@@ -272,8 +300,8 @@ def make_ppo(cfg: PPOParams, env: BatchEnv, network) -> tuple[Callable, Callable
 def make_chunk(update: Callable, updates_per_chunk: int) -> Callable:
     """``updates_per_chunk`` updates scanned into one pure ``chunk(state, env_params)`` (jit or vmap it)."""
 
-    def chunk(state, env_params):
-        return jax.lax.scan(lambda s, _: update(s, env_params), state, None, updates_per_chunk)
+    def chunk(state, env_params, behaviour=None):
+        return jax.lax.scan(lambda s, _: update(s, env_params, behaviour), state, None, updates_per_chunk)
 
     return chunk
 
@@ -323,6 +351,7 @@ def train_ppo(
     vmap_seeds: bool = True,
     on_chunk: Callable[[int, PPOPlan, dict[str, float], PPOState], bool | None] | None = None,
     stage: str = "agent",
+    behaviour=None,
 ) -> TrainedAgent:
     """Train PPO on ``env``; ``on_chunk(i, plan, summary, state)`` runs on the host between
     chunks and may return True to stop training there.
@@ -332,18 +361,22 @@ def train_ppo(
     or with ``vmap_seeds=False`` one after another through the single-seed program, chunk
     by chunk, so ``on_chunk`` sees the same stacked state either way. ``first_seed`` picks
     where in the seed sequence they start (``seed_keys``). ``stage`` names the
-    pipeline stage in errors (NaN from the env, a non-finite loss).
+    pipeline stage in errors (NaN from the env, a non-finite loss). ``behaviour``: the
+    dataset's rows (``DeviceRows`` with horizon ``cfg.num_steps``) when ``cfg.bc_coef`` is set.
     """
+    if getattr(cfg, "bc_coef", 0.0) and behaviour is None:
+        raise PowerkitError(f"{stage}: agent.params.bc_coef regularises towards a dataset's actions, "
+                            "but this agent was given no dataset")
     plan = plan_ppo(cfg)
     init, update = make_ppo(cfg, env, network)
     chunk = make_chunk(update, plan.updates_per_chunk)
     env_params = env.params
     keys = seed_keys(key, seeds, first_seed)
-    init, chunk = seed_programs(init, chunk, seeds, vmap_seeds, shared_args=1)
-    state = init(keys, env_params)
+    init, chunk = seed_programs(init, chunk, seeds, vmap_seeds, shared_args=2)
+    state = init(keys, env_params, behaviour)
     history = []
     for i in range(plan.num_chunks):
-        state, metrics = chunk(state, env_params)
+        state, metrics = chunk(state, env_params, behaviour)
         metrics = jax.device_get(metrics)
         summary = summarise_chunk(metrics) if seeds == 1 else summarise_seeds(metrics, seeds)
         summary["env_steps"] = (i + 1) * plan.updates_per_chunk * plan.steps_per_update
