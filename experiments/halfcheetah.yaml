@@ -58,6 +58,18 @@
 # (same dataset and members, reproduced to the digit) 888.2 [584.5, 1,129.7] over 20 seeds:
 # 0.68x. This manifest's full-length imagined episodes on those members: 398.8 [37.6, 566.1],
 # 0.41x (10 seeds). Hold-out selection: 0.71x and 0.30x. Neither reaches 0.8x.
+# Behaviour regularisation (2026-12-25, twenty-second sitting; agent.params.bc_coef: the PPO
+# loss adds the policy's NLL of the dataset's actions on windows of its best 10% of episodes,
+# bc_episodes): on the same dataset and members, 100-step imagined episodes, last checkpoints,
+# seeds 0-9 1,250.7 [1,060.4, 1,398.3] (every seed runs, 1.2-1.9 m/s) and twenty seeds 1,172.9
+# [998.3, 1,294.5]: 0.88x and 0.84x the online PPO's twenty seeds (1,470.1) from random, against
+# 0.68x without the term; the coefficient (1.0 of 0.1, 1.0) and the fraction (0.1 of 1.0, 0.1)
+# were chosen on seeds 10-19, which seeds 0-9 then confirmed. Imitating every episode (the
+# average of all ten checkpoints) is far worse: 27.6 and -132.7 on seeds 10-19. This manifest
+# runs that cell since (the measured run also had 2 hold-out members, which do not change the
+# 5 members or the last checkpoints). Stages then: agent 1,217 s (10 seeds), evaluate 691 s.
+# Its online baseline: powerkit run experiments/halfcheetah.yaml agent.plugin=ppo_online
+# agent.params.bc_coef=0 (the online PPO has no dataset to imitate).
 name: halfcheetah
 seed: 0
 
@@ -91,6 +103,9 @@ world_model:
   # after a reset (the cheetah dropping onto the ground, 3% of rows), where episode starts
   # would put every imagined episode (open-loop error by episode step, docs/results.md).
   start_states: all
+  # Imagined episodes of 100 steps (truncated, bootstrapped), not Algorithm 1's full length:
+  # 0.68x against 0.41x on the same members (2026-12-25, twenty seeds and ten).
+  episode_steps: 100
   params:
     hidden_sizes: [200, 200, 200]
     max_steps: 100000
@@ -103,6 +118,8 @@ agent:
   params:
     total_timesteps: 1000000
     log_chunks: 10
+    bc_coef: 1.0               # behaviour regularisation towards ...
+    bc_episodes: 0.1           # ... the best 10% of the dataset's episodes (header)
 
 evaluate:
   plugin: real_env

@@ -3,8 +3,9 @@
 # one every step (dr_step) or with a probability (dr_prob), at the two sparse ratios, dr at
 # 100%, and the same GRU PPO trained online on the real halfcheetah for the same 1M env steps
 # (the report's reference row and line; it must reach the median behaviour checkpoint).
-# Dataset, world models and agent settings are experiments/halfcheetah.yaml's (a run of that
-# manifest with the same --cache leaves this study its dataset and 100% ensemble); its header
+# Dataset and world models are experiments/halfcheetah.yaml's (a run of that manifest with the
+# same --cache leaves this study its dataset and 100% ensemble), and so is the agent but for
+# that manifest's 100-step episodes and behaviour term (here in their own cells); its header
 # says what was measured. 3 agent seeds per cell, 20 real episodes each. Measured
 # 2026-12-17/18 (docs/results.md). First run (before patience_measurements and
 # data_bounds_margin): every 1%/5% cell but wm at 1% below the random policy (-351), dr at
@@ -92,5 +93,10 @@ sweep:
     # which every member lets it run from), so 5 seeds' IQM swings with the draw (0.73x on seeds
     # 0-4, 0.58x on 0-9, sixth sitting).
     - {sampler.plugin: dr, dataset.params.ratio: 100, evaluate.seeds: 10, world_model.episode_steps: 100}
+    # The same cell with behaviour regularisation (agent.params.bc_coef towards the best 10% of
+    # episodes): experiments/halfcheetah.yaml's setting since 2026-12-25, 0.88x the online PPO on
+    # seeds 0-9 (docs/results.md). Only this cell has it: the sampler cells stay Algorithm 1's agent.
+    - {sampler.plugin: dr, dataset.params.ratio: 100, evaluate.seeds: 10, world_model.episode_steps: 100,
+       agent.params.bc_coef: 1.0, agent.params.bc_episodes: 0.1}
     # The online baseline: the same agent and budget in the real env (no dataset, models or sampler).
     - {agent.plugin: ppo_online, sampler.plugin: dr, dataset.params.ratio: 100}

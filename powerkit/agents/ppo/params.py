@@ -87,9 +87,10 @@ class RecurrentPPOParams(PPOParams):
 
     @model_validator(mode="after")
     def _bc_episodes_needs_bc_coef(self):
-        if "bc_episodes" in self.model_fields_set and not self.bc_coef:
-            raise ValueError("bc_episodes chooses what the behaviour term imitates, but bc_coef is 0: set "
-                             "bc_coef too, or remove bc_episodes")
+        # bc_coef: 0 said outright turns the term off (e.g. a manifest's online baseline, below).
+        if "bc_episodes" in self.model_fields_set and "bc_coef" not in self.model_fields_set:
+            raise ValueError("bc_episodes chooses what the behaviour term imitates, but bc_coef is not set: "
+                             "set bc_coef too, or remove bc_episodes")
         return self
 
 
@@ -123,5 +124,5 @@ class OnlinePPOParams(RecurrentPPOParams):
     def _no_behaviour_data(self):
         if self.bc_coef:
             raise ValueError("bc_coef regularises towards a dataset's actions; the online PPO has no dataset "
-                             "(it requires only the real env): remove it")
+                             "(it requires only the real env): remove it, or set agent.params.bc_coef=0")
         return self
