@@ -601,3 +601,28 @@ def test_the_agent_imitates_only_the_best_episodes_with_bc_episodes():
     pi = network.apply(trained.params, network.initial_hidden(1), (obs, jnp.zeros((8, 1), bool).at[0].set(True)))[1]
     means = np.asarray(pi.mean())[:, 0, 0]
     assert (means[0::2] > 0.3).all() and (means[1::2] < -0.3).all(), means
+
+
+def test_behaviour_cloning_on_the_best_episodes_takes_their_actions():
+    """Guards the bc agent's ``bc_episodes`` ('%BC', the reference for the behaviour term):
+    on the dataset above, cloning the best half takes the paying episodes' signs; cloning
+    every episode averages them to about 0."""
+    from types import SimpleNamespace
+
+    from powerkit.agents.base import AgentInputs
+    from powerkit.agents.bc.agent import BCAgent
+    from powerkit.agents.bc.params import BCParams
+
+    env = TimeLimitEnv(8, 8, alternating_obs, lambda t, a: -(a[:, 0] ** 2), CONTINUOUS, 2)
+    signs = np.tile([0.6, -0.6], 4)
+    data = alternating_dataset(8, 10, signs, reward=(signs > 0).astype(float))
+    ctx = SimpleNamespace(key=jax.random.PRNGKey(0), seeds=1, first_seed=0, vmap_seeds=False, agent_monitor=None,
+                          progress_callback=lambda stage, total: lambda i, summary, step=None: None)
+    means = {}
+    for fraction in (0.5, 1.0):
+        agent = BCAgent(BCParams(epochs=100, batch_size=16, hidden_size=16, bc_episodes=fraction, log_chunks=1))
+        trained = agent.train(ctx, AgentInputs(env=env, dataset=data))
+        means[fraction] = np.asarray(policy_of(agent.network(env), trained.params, jnp.eye(2)).mean())[0, :, 0]
+    # Measured: +0.600 / −0.600 on the best half; +0.001 / −0.000 on every episode.
+    assert means[0.5][0] > 0.4 and means[0.5][1] < -0.4, means
+    assert np.abs(means[1.0]).max() < 0.2, means

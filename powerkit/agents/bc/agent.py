@@ -26,6 +26,8 @@ class BCAgent(ActorCriticAgent):
 
     def train(self, ctx, inputs: AgentInputs) -> TrainedAgent:
         p, data, env = self.params, inputs.dataset, inputs.env
+        if p.bc_episodes < 1:
+            data = data.best_episodes(p.bc_episodes)
         network = self.network(env)
         policy = ActorCriticPolicy(network)
         n = len(data)

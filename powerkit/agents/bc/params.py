@@ -20,4 +20,8 @@ class BCParams(Params):
     activation: Literal["tanh", "relu"] = Field("tanh", description="Activation of the dense layers.")
     network: NetworkName = Field("mlp", description="A registered feed-forward `network` component.")
     normalize_obs: bool = Field(False, description="Scale bounded observation dimensions to [-1, 1].")
+    bc_episodes: float = Field(
+        1.0, gt=0, le=1, description="The fraction of the dataset's episodes, those with the highest returns, "
+        "it imitates (1: all of them; 0.1: the best tenth, in a curated dataset the best checkpoints': '%BC').",
+    )
     log_chunks: int = Field(5, ge=1, description="Epochs are run in this many equal jitted chunks (the epochs rounded up to whole chunks); the host logs between them.")
