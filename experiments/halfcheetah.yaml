@@ -65,7 +65,8 @@
 # [998.3, 1,294.5]: 0.88x and 0.84x the online PPO's twenty seeds (1,470.1) from random, against
 # 0.68x without the term; the coefficient (1.0 of 0.1, 1.0) and the fraction (0.1 of 1.0, 0.1)
 # were chosen on seeds 10-19, which seeds 0-9 then confirmed. Imitating every episode (the
-# average of all ten checkpoints) is far worse: 27.6 and -132.7 on seeds 10-19. This manifest
+# average of all ten checkpoints) is far worse: 27.6 and -132.7 on seeds 10-19; cloning the best
+# 10% with no world model (agent: bc, bc_episodes 0.1) is better: 1,462.5, 1.00x. This manifest
 # runs that cell since (the measured run also had 2 hold-out members, which do not change the
 # 5 members or the last checkpoints). Stages then: agent 1,217 s (10 seeds), evaluate 691 s.
 # Its online baseline: powerkit run experiments/halfcheetah.yaml agent.plugin=ppo_online
