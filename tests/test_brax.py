@@ -211,7 +211,23 @@ def test_the_brax_study_runs_the_single_run_manifests_settings(env_id):
     root = Path(__file__).parents[1] / "experiments"
     single = yaml.safe_load((root / f"{env_id}.yaml").read_text())
     study = yaml.safe_load((root / "study" / f"brax_{env_id}.yaml").read_text())
+    # What only the agent sees (the imagined episodes' length, the behaviour term) may differ
+    # from the study's base, which keeps Algorithm 1's agent: it is not in the ensemble's cache
+    # key, and the study then has the single run's own cell among its includes.
+    agent_side = {("world_model", "episode_steps"), ("agent", "bc_coef"), ("agent", "bc_episodes")}
+    single_cell = {}
     for section in ("seed", "env", "dataset", "world_model", "sampler", "agent"):
-        assert study[section] == single[section], section
-    online = study["sweep"]["include"][-1]
+        base, own = study[section], single[section]
+        if section in ("world_model", "agent"):
+            own = dict(own, params=dict(own.get("params") or {})) if section == "agent" else dict(own)
+            where = own["params"] if section == "agent" else own
+            for stage, key in agent_side:
+                if stage == section and key in where:
+                    single_cell[f"{stage}.{'params.' if stage == 'agent' else ''}{key}"] = where.pop(key)
+        assert base == own, section
+    includes = study["sweep"]["include"]
+    if single_cell:
+        assert any(single_cell.items() <= cell.items() and cell.get("dataset.params.ratio") == 100
+                   for cell in includes), single_cell
+    online = includes[-1]
     assert online["agent.plugin"] == "ppo_online"  # the reference row, same agent params and budget
